@@ -124,15 +124,33 @@ class Motions:
         Raises:
             ValueError: If ``val_fraction`` is outside [0, 1).
         """
-        if not 0.0 <= val_fraction < 1.0:
-            raise ValueError(f"val_fraction: must be in [0, 1), got {val_fraction!r}; use e.g. 0.1")
-        n = len(self)
-        n_val = int(round(n * val_fraction))
-        if val_fraction > 0 and n >= 2:
-            n_val = min(max(n_val, 1), n - 1)
-        perm = np.random.default_rng(seed).permutation(n)
-        val_idx, train_idx = np.sort(perm[:n_val]), np.sort(perm[n_val:])
+        train_idx, val_idx = split_indices(len(self), val_fraction, seed)
         return self.subset(train_idx), self.subset(val_idx)
+
+
+def split_indices(
+    n: int, val_fraction: float = 0.1, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The indices of :meth:`Motions.split` for N motions, without loading them.
+
+    Args:
+        n: Number of motions.
+        val_fraction: As :meth:`Motions.split`.
+        seed: As :meth:`Motions.split`.
+
+    Returns:
+        ``(train_idx, val_idx)``, sorted int64 arrays that partition ``range(n)``.
+
+    Raises:
+        ValueError: If ``val_fraction`` is outside [0, 1).
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction: must be in [0, 1), got {val_fraction!r}; use e.g. 0.1")
+    n_val = int(round(n * val_fraction))
+    if val_fraction > 0 and n >= 2:
+        n_val = min(max(n_val, 1), n - 1)
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
 def _as_paths(paths: str | Path | Sequence[str | Path]) -> list[Path]:
