@@ -12,7 +12,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from ppl_ood import __version__, cli_data, cli_models
+from ppl_ood import __version__, cli_data, cli_experiment, cli_models
 
 
 class UserError(Exception):
@@ -30,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     cli_data.register(sub)
     cli_models.register(sub)
+    cli_experiment.register(sub)
     return parser
 
 

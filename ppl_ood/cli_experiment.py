@@ -1,0 +1,52 @@
+"""Sub-command ``ppl-ood reproduce``: one of the paper's experiments end to end.
+
+``ppl-ood reproduce EXPERIMENT --preset quick|paper [--seeds N] --out DIR [--workers W]
+[--no-progress]`` generates the data, trains the VAE and every family, predicts, evaluates and
+writes the run folder (see :mod:`ppl_ood.experiment`), then prints ``DIR/table.md``. Rerunning the
+same command resumes: finished stages are skipped. ``EXPERIMENT`` is a builtin name (``ppl-ood
+reproduce --list``) or a ``.toml`` path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``reproduce``."""
+    p = sub.add_parser(
+        "reproduce",
+        help="run one of the paper's experiments end to end (resumable)",
+        description="Generate -> train -> predict -> evaluate -> report into --out; a rerun "
+        "skips finished stages. Prints the Table-I style tables (DIR/table.md).",
+    )
+    p.add_argument("experiment", nargs="?", help="textures | obstacles | building | FILE.toml")
+    p.add_argument("--preset", default="quick", help="quick (<= 15 min) | paper (default quick)")
+    p.add_argument("--seeds", type=int, default=1, help="training seeds 0..N-1 (default 1)")
+    p.add_argument("--out", type=Path, default=None, help="run folder DIR")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--list", action="store_true", help="list the builtin experiments and exit")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(handler=_reproduce)
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from ppl_ood.experiment import list_experiments, load_experiment, reproduce
+
+    if args.list:
+        for name in list_experiments():
+            cfg = load_experiment(name, "quick")
+            print(f"{name:12s} {cfg.description}")
+        return 0
+    if args.experiment is None or args.out is None:
+        raise ValueError("reproduce: pass EXPERIMENT and --out DIR (or --list)")
+    cfg = load_experiment(args.experiment, args.preset)
+    t0 = time.perf_counter()
+    reproduce(cfg, args.out, seeds=args.seeds, workers=args.workers, progress=not args.no_progress)
+    print((args.out / "table.md").read_text())
+    print(f"ppl-ood reproduce: {cfg.name} ({cfg.preset}) in {time.perf_counter() - t0:.0f} s; "
+          f"run folder {args.out}", file=sys.stderr)  # fmt: skip
+    return 0

@@ -1,0 +1,165 @@
+"""The figures of a run folder (the paper's Figs. 3-9), from the stages' files and seed 0's VAE.
+
+- ``curves_<set>.png``: crashes averted against autonomy, every family dashed without and solid
+  with the VAE, NLL in grey (Figs. 4 and 6).
+- ``reconstructions.png``: training and test images, each with two sampled reconstructions
+  (Figs. 3 and 7).
+- ``nll_histogram.png``: the VAE's NLL of the evaluated training-environment and test images
+  (Fig. 8).
+- ``latent_map.png``: t-SNE of 10 latent samples per image for training images, further
+  in-distribution (held-out) images and each test environment's images (Fig. 9).
+- ``drives.png``: top-down maps of drives coloured by the predicted TTC std, with the VAE (top)
+  and without (bottom) (Fig. 5; only for experiments with ``drive_envs``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ppl_ood.evaluate import Curve
+from ppl_ood.experiment import TRAIN_SET
+from ppl_ood.experiment_run import NLL_ROW, Run
+
+
+def read_images(files: list[str], indices: list[int]) -> np.ndarray:
+    """uint8 (N, 36, 64, 3) images at ``indices`` of the concatenation of ``files``."""
+    from ppl_ood.data.storage import read_motions
+    from ppl_ood.experiment_run import _num_motions
+
+    sizes = np.cumsum([0] + [_num_motions(Path(f)) for f in files])
+    idx = np.asarray(indices, dtype=np.int64)
+    out = []
+    for k, f in enumerate(files):
+        local = idx[(idx >= sizes[k]) & (idx < sizes[k + 1])] - sizes[k]
+        if len(local):
+            out.append(read_motions(f, rows=np.sort(local)).images)
+    return np.concatenate(out)
+
+
+def _reconstructions(run: Run, vae) -> np.ndarray:
+    """Figs. 3/7 panel: ``recon_images`` training and test images, two samples each."""
+    import torch
+
+    from ppl_ood.inference.predictive import images_from_uint8
+    from ppl_ood.plots import reconstructions_figure
+
+    k = run.cfg.recon_images
+    groups = [(TRAIN_SET, run.eval_indices(TRAIN_SET, 0))]
+    groups += [(e, run.eval_indices(e, 0)) for e in run.cfg.test_envs]
+    imgs, labels = [], []
+    for name, (files, idx) in groups:
+        imgs.append(read_images(files, idx[:k]))
+        labels += [f"{name} {i + 1}" for i in range(min(k, len(idx)))]
+    x = np.concatenate(imgs)  # (N, 36, 64, 3)
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        xt = images_from_uint8(x)
+        mu, sd = vae.encode(xt)
+        z = mu[:, None] + sd[:, None] * torch.randn(len(x), 2, mu.shape[1])  # (N, 2, D)
+        rec = vae.sample_x(z.reshape(-1, mu.shape[1])).clamp(0, 1)  # (2N, 3, 36, 64)
+    rec = rec.reshape(len(x), 2, *rec.shape[1:]).permute(0, 1, 3, 4, 2).numpy()
+    groups_of = [lb.rsplit(" ", 1)[0] for lb in labels]
+    return reconstructions_figure(
+        x,
+        rec,
+        labels,
+        groups=groups_of,
+        title=f"{run.cfg.name}: images and two VAE reconstructions",
+    )
+
+
+def _latents(run: Run, vae):
+    import torch
+
+    from ppl_ood.data.loader import split_indices
+    from ppl_ood.inference.predictive import images_from_uint8
+    from ppl_ood.plots import latent_map_figure
+
+    c = run.cfg
+    files, held_out = run.eval_indices(TRAIN_SET, 0)
+    n = sum(_n(f) for f in files)
+    fit_idx, _ = split_indices(n, c.val_fraction, 0)
+    rng = np.random.default_rng(c.data_seed)
+    groups = {"train (fitted)": (files, np.sort(rng.choice(fit_idx, c.latent_images, False)))}
+    groups["in-distribution (held out)"] = (files, held_out[: c.latent_images])
+    for e in c.test_envs:
+        f, idx = run.eval_indices(e, 0)
+        groups[f"OOD: {e}"] = (f, idx[: c.latent_images])
+    latents = {}
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        for name, (f, idx) in groups.items():
+            mu, sd = vae.encode(images_from_uint8(read_images(f, list(idx))))
+            latents[name] = (
+                mu[:, None] + sd[:, None] * torch.randn(len(mu), c.latent_samples, mu.shape[1])
+            ).numpy()
+    return latent_map_figure(latents, title=f"{c.name}: t-SNE of sampled latents")
+
+
+def _n(path: str) -> int:
+    from ppl_ood.experiment_run import _num_motions
+
+    return _num_motions(Path(path))
+
+
+def _drives(run: Run):
+    from ppl_ood.experiment_tasks import read_result
+    from ppl_ood.plots import Drive, drive_uncertainty_panels
+
+    drives = []
+    for which, label in (("vae", "with VAE"), ("none", "without VAE")):
+        for env in run.cfg.drive_envs:
+            d = read_result(run.drive_file(env))
+            drives.append(
+                Drive(
+                    d["top_down"],
+                    tuple(d["extent"]),
+                    d["poses"],
+                    d[f"ttc_std_{which}"],
+                    f"{env}, {run.drive_row()} {label}",
+                )
+            )
+    return drive_uncertainty_panels(
+        drives,
+        label="std of time to collision (s)",
+        title=f"{run.cfg.name}: drives coloured by uncertainty",
+    )
+
+
+def write_figures(run: Run, sets: dict) -> dict[str, str]:
+    """Write every figure the run's files allow; return figure name -> path."""
+    from ppl_ood.checkpoint import load_vae
+    from ppl_ood.experiment_report import display_name
+    from ppl_ood.experiment_tasks import read_result
+    from ppl_ood.plots import curves_figure, nll_histogram_figure, save_figure
+
+    out_dir = run.root / "figures"
+    written: dict[str, str] = {}
+
+    def save(name: str, fig) -> None:
+        written[name] = str(save_figure(fig, out_dir / f"{name}.png"))
+
+    for eval_set, d in sets.items():
+        curves = {display_name(r): Curve.from_dict(cds[0]) for r, cds in d["curves"].items()}
+        if curves:
+            save(f"curves_{eval_set}", curves_figure(curves, title=f"{run.cfg.name}: {eval_set}"))
+    nll = {}
+    for eval_set in run.cfg.eval_sets:
+        path = run.prediction(0, eval_set, NLL_ROW)
+        if path.is_file():
+            nll[eval_set] = read_result(path)["nll"]
+    if nll:
+        save(
+            "nll_histogram",
+            nll_histogram_figure(nll, unit="bits/dim", title=f"{run.cfg.name}: VAE NLL of x*"),
+        )
+    vae_dir = run.checkpoint(0, "vae")
+    if (vae_dir / "meta.json").is_file():
+        vae = load_vae(vae_dir)
+        save("reconstructions", _reconstructions(run, vae))
+        save("latent_map", _latents(run, vae))
+    if run.cfg.drive_envs and all(run.drive_file(e).is_file() for e in run.cfg.drive_envs):
+        save("drives", _drives(run))
+    return written

@@ -1,0 +1,278 @@
+"""The report of a run folder: metrics, Table-I tables and the paper's figures.
+
+Reads only the files the stages wrote (:mod:`ppl_ood.experiment_run`), so it can be rerun on any
+finished or partial run. Writes ``metrics.json``, ``metrics.csv``, ``table.md`` and
+``figures/*.png``.
+
+**Methods** (the rows of each table), per evaluated set:
+
+- ``<Family>``: the predictor alone, x* fed directly. Rule: the deterministic family has no
+  spread, so it uses ``mu - beta < 2`` (the paper's Deterministic row); the Bayesian families use
+  ``mu - beta * sigma < 2``.
+- ``<Family> + VAE``: the paper's method, x ~ p(x | z), z ~ q(z | x*), rule ``mu - beta * sigma``.
+- ``<Family> (recon-trained) + VAE``: the same with a predictor trained on VAE reconstructions
+  (issue item 4: which input the predictor should be trained on).
+- ``NLL``: the VAE's NLL of x* above a threshold.
+- ``Deterministic + NLL``: both rules ORed. The thresholds are the envelope of the sweep on the
+  ``train`` set (held-out motions of the training environments), applied unchanged to each test
+  set (choosing them on the test set would tune on the data reported).
+- ``<Family> + VAE (MCMC)``: the encoder posterior sampled by HMC, on the first ``mcmc_motions``
+  motions of the set only, beside the amortized row on the same motions.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+
+import numpy as np
+
+from ppl_ood.evaluate import (
+    AUTONOMY_LEVELS,
+    Curve,
+    averted_table,
+    evaluate_at,
+    sweep,
+    table_markdown,
+)
+from ppl_ood.experiment import TRAIN_SET
+from ppl_ood.experiment_run import MCMC_SUFFIX, NLL_ROW, RECON_SUFFIX, VAE_SUFFIX, Run
+from ppl_ood.metrics import aupr, auroc, brier_score, crashed_within_2s, expected_calibration_error
+from ppl_ood.sim.car import CRASH_STEP_2S
+
+DISPLAY = {
+    "deterministic": "Deterministic",
+    "bootstrap": "Bootstrap",
+    "concrete_dropout": "Concrete dropout",
+    "bbb": "BBB",
+}
+DET_NLL = "deterministic+nll"
+
+
+def display_name(row: str) -> str:
+    """A row id (``bbb+vae``, ``deterministic-recon+vae``, ``nll``) as a table label."""
+    if row == NLL_ROW:
+        return "NLL"
+    if row == DET_NLL:
+        return "Deterministic + NLL"
+    mcmc = row.endswith(MCMC_SUFFIX)
+    base = row.removesuffix(MCMC_SUFFIX).removesuffix(VAE_SUFFIX)
+    recon = base.endswith(RECON_SUFFIX)
+    base = base.removesuffix(RECON_SUFFIX)
+    name = DISPLAY.get(base, base)
+    if recon:
+        name += " (recon-trained)"
+    if mcmc:
+        return name + " + VAE (MCMC)"
+    return name + (" + VAE" if row.endswith(VAE_SUFFIX) else "")
+
+
+def _curve(row: str, r: dict) -> Curve:
+    if row == NLL_ROW:
+        return sweep("nll", r["collided"], nll=r["nll"])
+    if row == "deterministic":
+        return sweep("deterministic", r["collided"], ttc_mean=r["ttc_mean"])
+    return sweep("uncertainty", r["collided"], ttc_mean=r["ttc_mean"], ttc_std=r["ttc_std"])
+
+
+def _scores(row: str, r: dict) -> dict:
+    y = crashed_within_2s(r["collided"])
+    score = r["nll"] if row == NLL_ROW else r["mean_probs"][:, CRASH_STEP_2S]
+    out = {"n_motions": int(len(y)), "n_crashes_2s": int(y.sum())}
+    if 0 < y.sum() < len(y):
+        out["auroc_2s"], out["aupr_2s"] = auroc(score, y), aupr(score, y)
+    if row != NLL_ROW:
+        brier = brier_score(r["mean_probs"], r["collided"])
+        ece = expected_calibration_error(r["mean_probs"], r["collided"])
+        out |= {
+            "brier_mean": float(brier.mean()),
+            "brier_per_step": brier.tolist(),
+            "ece_mean": float(ece.mean()),
+            "ece_per_step": ece.tolist(),
+            "ttc_std_mean": float(np.mean(r["ttc_std"])),
+            "seconds_per_motion": r["seconds"] / len(y),
+        }
+    return out
+
+
+def _load_all(run: Run, seed: int, eval_set: str) -> dict[str, dict]:
+    from ppl_ood.experiment_tasks import read_result
+
+    rows = {}
+    for row in [*run.rows(), NLL_ROW]:
+        path = run.prediction(seed, eval_set, row)
+        if path.is_file():
+            rows[row] = read_result(path)
+    return rows
+
+
+def _det_nll_betas(run: Run, seed: int) -> np.ndarray | None:
+    rows = _load_all(run, seed, TRAIN_SET)
+    if "deterministic" not in rows or NLL_ROW not in rows:
+        return None
+    d, n = rows["deterministic"], rows[NLL_ROW]
+    curve = sweep(DET_NLL, d["collided"], ttc_mean=d["ttc_mean"], nll=n["nll"])
+    return curve.betas
+
+
+def evaluate_run(run: Run) -> dict:
+    """Curves, tables and scores of every set, row and seed of a run."""
+    c = run.cfg
+    seeds = run.all_seeds()
+    betas = {s: _det_nll_betas(run, s) for s in seeds}
+    sets: dict[str, dict] = {}
+    for eval_set in c.eval_sets:
+        curves: dict[str, list[Curve]] = {}
+        scores: dict[str, list[dict]] = {}
+        for s in seeds:
+            rows = _load_all(run, s, eval_set)
+            for row, r in rows.items():
+                curves.setdefault(row, []).append(_curve(row, r))
+                scores.setdefault(row, []).append(_scores(row, r))
+            if betas[s] is not None and "deterministic" in rows and NLL_ROW in rows:
+                d, n = rows["deterministic"], rows[NLL_ROW]
+                curves.setdefault(DET_NLL, []).append(
+                    evaluate_at(
+                        DET_NLL, betas[s], d["collided"], ttc_mean=d["ttc_mean"], nll=n["nll"]
+                    )
+                )
+        order = [r for r in [*run.rows(), NLL_ROW, DET_NLL] if r in curves]
+        usable = {r: curves[r] for r in order if _covers(curves[r])}
+        table = averted_table({display_name(r): usable[r] for r in usable}) if usable else None
+        sets[eval_set] = {
+            "table": table,
+            "curves": {r: [cv.to_dict() for cv in curves[r]] for r in order},
+            "scores": scores,
+        }
+        mc = _mcmc(run, seeds, eval_set)
+        if mc:
+            sets[eval_set]["mcmc"] = mc
+    return sets
+
+
+def _covers(cs: list[Curve]) -> bool:
+    lo, hi = min(AUTONOMY_LEVELS), max(AUTONOMY_LEVELS)
+    return all(cv.autonomy[0] <= lo and cv.autonomy[-1] >= hi for cv in cs)
+
+
+def _mcmc(run: Run, seeds: list[int], eval_set: str) -> dict | None:
+    from ppl_ood.experiment_tasks import read_result
+
+    fam = run.cfg.mcmc_family
+    out = {}
+    for s in seeds:
+        path = run.prediction(s, eval_set, fam + MCMC_SUFFIX)
+        amort = run.prediction(s, eval_set, fam + VAE_SUFFIX)
+        if not (path.is_file() and amort.is_file()):
+            continue
+        m, a = read_result(path), read_result(amort)
+        keep = np.isin(a["index"], m["index"])
+        a = {
+            k: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == keep.shape else v)
+            for k, v in a.items()
+        }
+        a["seconds"] = a["seconds"] * keep.mean()
+        out[f"seed_{s}"] = {
+            "motions": int(len(m["index"])),
+            "mcmc": _scores(fam + MCMC_SUFFIX, m),
+            "amortized_same_motions": _scores(fam + VAE_SUFFIX, a),
+            "r_hat_median": float(np.median(m["r_hat"])),
+            "r_hat_max": float(np.max(m["r_hat"])),
+            "ess_min": float(np.min(m["ess"])),
+            "divergences": int(np.sum(m["divergences"])),
+            "seconds_per_image": m["seconds"] / max(1, len(m["index"])),
+        }
+    return out or None
+
+
+# ----------------------------------------------------------------------------- outputs
+def _csv(sets: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    lv = [f"averted@{100 * v:g}%" for v in AUTONOMY_LEVELS]
+    keys = ["auroc_2s", "aupr_2s", "brier_mean", "ece_mean", "ttc_std_mean", "n_motions"]
+    w.writerow(["set", "method", "seed", *lv, *keys])
+    for eval_set, d in sets.items():
+        for row, cds in d["curves"].items():
+            for s, cd in enumerate(cds):
+                cv = Curve.from_dict(cd)
+                vals = cv.averted_at() * 100 if _covers([cv]) else [float("nan")] * len(lv)
+                sc = (d["scores"].get(row) or [{}] * len(cds))[s]
+                w.writerow(
+                    [
+                        eval_set,
+                        display_name(row),
+                        s,
+                        *[f"{v:.4f}" for v in vals],
+                        *[sc.get(k, "") for k in keys],
+                    ]
+                )
+    return buf.getvalue()
+
+
+def _markdown(run: Run, sets: dict, wall: dict) -> str:
+    c = run.cfg
+    lines = [f"# {c.name} ({c.preset} preset)\n", c.description + "\n"]
+    lines.append(
+        f"Seeds: {run.all_seeds()}; {c.motions} motions per environment; S = "
+        f"{c.samples} Monte Carlo samples; crashes averted (%) at each autonomy level.\n"
+    )
+    for eval_set, d in sets.items():
+        kind = "held-out motions of the training environments" if eval_set == TRAIN_SET else "test"
+        n = d["scores"].get("deterministic", [{}])[0]
+        lines.append(
+            f"## {eval_set} ({kind}; {n.get('n_motions')} motions, "
+            f"{n.get('n_crashes_2s')} crash within 2 s)\n"
+        )
+        if d["table"] is not None:
+            lines.append(table_markdown(d["table"]))
+        sc = {display_name(r): v[0] for r, v in d["scores"].items()}
+        lines.append("| Method | AUROC (2 s) | AUPR (2 s) | Brier | ECE | mean TTC std (s) |")
+        lines.append("|:--|--:|--:|--:|--:|--:|")
+        for name, v in sc.items():
+            cells = [
+                v.get(k) for k in ("auroc_2s", "aupr_2s", "brier_mean", "ece_mean", "ttc_std_mean")
+            ]
+            lines.append(
+                f"| {name} (seed 0) | "
+                + " | ".join("" if x is None else f"{x:.3f}" for x in cells)
+                + " |"
+            )
+        lines.append("")
+        for s, m in (d.get("mcmc") or {}).items():
+            am = m["amortized_same_motions"]
+            lines.append(
+                f"MCMC encoder ({s}, first {m['motions']} motions): AUROC "
+                f"{m['mcmc'].get('auroc_2s', float('nan')):.3f} vs amortized "
+                f"{am.get('auroc_2s', float('nan')):.3f}; mean TTC std "
+                f"{m['mcmc']['ttc_std_mean']:.3f} vs {am['ttc_std_mean']:.3f} s; "
+                f"R-hat median {m['r_hat_median']:.2f} (max {m['r_hat_max']:.2f}), "
+                f"{m['divergences']} divergences, {m['seconds_per_image']:.1f} s per image.\n"
+            )
+    lines.append("Wall time per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in wall.items()))
+    return "\n".join(lines) + "\n"
+
+
+def write_report(run: Run) -> dict:
+    """Evaluate the run and write ``metrics.json``, ``metrics.csv``, ``table.md`` and figures."""
+    from ppl_ood.experiment_figures import write_figures
+    from ppl_ood.experiment_run import _atomic_json
+
+    t0 = time.perf_counter()
+    sets = evaluate_run(run)
+    figures = write_figures(run, sets)
+    run._time("report", time.perf_counter() - t0)
+    wall = run.timings()
+    report = {
+        "experiment": run.cfg.to_dict(),
+        "seeds": run.all_seeds(),
+        "wall_seconds": wall | {"total": sum(wall.values())},
+        "sets": sets,
+        "figures": figures,
+    }
+    _atomic_json(run.root / "metrics.json", report)
+    (run.root / "metrics.csv").write_text(_csv(sets))
+    (run.root / "table.md").write_text(_markdown(run, sets, report["wall_seconds"]))
+    return json.loads(json.dumps(report))

@@ -1,0 +1,214 @@
+"""The experiment runner end to end on a tiny obstacles run: files, tables, figures, resume."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ppl_ood.evaluate import Curve, evaluate_at, sweep
+from ppl_ood.experiment import (
+    ExperimentConfig,
+    list_experiments,
+    load_experiment,
+    reproduce,
+)
+from ppl_ood.experiment_run import Run
+from ppl_ood.experiment_tasks import read_result
+
+# Small enough for the test suite, large enough that every set has crashes and non-crashes.
+TINY = {
+    "motions": 48,
+    "vae_epochs": 1,
+    "predictor_epochs": 1,
+    "samples": 3,
+    "members": 2,
+    "test_motions": 24,
+    "train_eval_motions": 12,
+    "nll_samples": 2,
+    "mcmc_motions": 1,
+    "mcmc_warmup": 4,
+    "recon_images": 2,
+    "latent_images": 4,
+    "latent_samples": 3,
+    "drive_steps": 4,
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    cfg = load_experiment("obstacles", "quick", TINY)
+    report = reproduce(cfg, out, workers=1, progress=False)
+    return cfg, out, report
+
+
+def _mtimes(root):
+    return {
+        p: p.stat().st_mtime_ns
+        for p in root.rglob("*")
+        if p.is_file() and "figures" not in p.parts and p.suffix in (".h5", ".safetensors")
+    }
+
+
+def test_builtin_experiments_and_presets_load():
+    assert set(list_experiments()) >= {"textures", "obstacles", "building"}
+    for name in list_experiments():
+        for preset in ("quick", "paper"):
+            cfg = load_experiment(name, preset)
+            assert isinstance(cfg, ExperimentConfig) and cfg.preset == preset
+    paper = load_experiment("textures", "paper")
+    assert paper.motions == 30000 and paper.samples == 100  # the paper's scale [V-A]
+    assert set(paper.families) == {"deterministic", "bootstrap", "concrete_dropout", "bbb"}
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"motionz": 3}, "unknown key 'motionz'"),
+        ({"motions": "many"}, "'motions' must be an integer"),
+        ({"families": ["deterministic", "gp"]}, "family"),
+        ({"drive_envs": ["moon"]}, "moon"),
+        ({"ttc": "soon"}, "ttc"),
+        ({"samples": 1}, "samples"),
+        ({"recon_families": ["bbb"], "families": ["deterministic"]}, "recon_families"),
+    ],
+)
+def test_bad_settings_name_the_key(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        load_experiment("textures", "quick", overrides)
+
+
+def test_unknown_experiment_and_preset_list_the_valid_ones(tmp_path):
+    with pytest.raises(ValueError, match="textures"):
+        load_experiment("texturez", "quick")
+    with pytest.raises(ValueError, match="paper"):
+        load_experiment("textures", "huge")
+    bad = tmp_path / "mine.toml"
+    bad.write_text("[experiment]\nname = 'x'\n[typo]\n")
+    with pytest.raises(ValueError, match="unknown table"):
+        load_experiment(bad, "quick")
+
+
+def test_run_folder_has_config_metrics_tables_and_every_figure(tiny_run):
+    cfg, out, report = tiny_run
+    conf = json.loads((out / "config.json").read_text())
+    assert conf["experiment"]["motions"] == TINY["motions"] and conf["seeds"] == [0]
+    assert conf["versions"]["torch"]
+    assert json.loads((out / "metrics.json").read_text())["sets"].keys() == report["sets"].keys()
+    assert set(report["sets"]) == {"test_rearranged", "test_cones", "train"}
+    for name in (
+        "curves_test_cones",
+        "curves_test_rearranged",
+        "curves_train",
+        "nll_histogram",
+        "reconstructions",
+        "latent_map",
+        "drives",
+    ):
+        assert (out / "figures" / f"{name}.png").stat().st_size > 1000, name
+    table = (out / "table.md").read_text()
+    for method in (
+        "Deterministic",
+        "BBB + VAE",
+        "Bootstrap + VAE",
+        "Concrete dropout + VAE",
+        "Deterministic (recon-trained) + VAE",
+        "NLL",
+        "Deterministic + NLL",
+    ):
+        assert f"| {method} |" in table, method
+    csv_rows = (out / "metrics.csv").read_text().splitlines()
+    assert csv_rows[0].startswith("set,method,seed,averted@50%")
+    assert len(csv_rows) == 1 + 3 * 11  # 3 sets x 11 methods x 1 seed
+
+
+def test_tables_are_computed_from_the_stored_predictions(tiny_run):
+    cfg, out, report = tiny_run
+    run = Run(cfg, out)
+    r = read_result(run.prediction(0, "test_cones", "bbb+vae"))
+    assert r["ttc_mean"].shape == r["ttc_std"].shape == (TINY["test_motions"],)
+    assert np.all(r["ttc_std"] >= 0) and np.all((r["ttc_mean"] > 0) & (r["ttc_mean"] <= 4))
+    curve = sweep("uncertainty", r["collided"], ttc_mean=r["ttc_mean"], ttc_std=r["ttc_std"])
+    stored = Curve.from_dict(report["sets"]["test_cones"]["curves"]["bbb+vae"][0])
+    np.testing.assert_allclose(stored.averted, curve.averted)
+    row = next(
+        x for x in report["sets"]["test_cones"]["table"]["rows"] if x["method"] == "BBB + VAE"
+    )
+    np.testing.assert_allclose(row["averted"], 100 * curve.averted_at())
+
+
+def test_deterministic_plus_nll_thresholds_come_from_the_training_environment(tiny_run):
+    cfg, out, report = tiny_run
+    run = Run(cfg, out)
+    tr = {k: read_result(run.prediction(0, "train", k)) for k in ("deterministic", "nll")}
+    betas = sweep(
+        "deterministic+nll",
+        tr["deterministic"]["collided"],
+        ttc_mean=tr["deterministic"]["ttc_mean"],
+        nll=tr["nll"]["nll"],
+    ).betas
+    te = {k: read_result(run.prediction(0, "test_cones", k)) for k in ("deterministic", "nll")}
+    want = evaluate_at(
+        "deterministic+nll",
+        betas,
+        te["deterministic"]["collided"],
+        ttc_mean=te["deterministic"]["ttc_mean"],
+        nll=te["nll"]["nll"],
+    )
+    got = Curve.from_dict(report["sets"]["test_cones"]["curves"]["deterministic+nll"][0])
+    np.testing.assert_allclose(got.autonomy, want.autonomy)
+    np.testing.assert_allclose(got.averted, want.averted)
+
+
+def test_mcmc_row_reports_diagnostics_on_its_subset(tiny_run):
+    _, _, report = tiny_run
+    m = report["sets"]["test_cones"]["mcmc"]["seed_0"]
+    assert m["motions"] == 1 and m["seconds_per_image"] > 0
+    assert m["amortized_same_motions"]["n_motions"] == 1
+
+
+def test_rerun_skips_every_finished_stage(tiny_run):
+    cfg, out, _ = tiny_run
+    before = _mtimes(out)
+    reproduce(cfg, out, workers=1, progress=False)
+    assert _mtimes(out) == before
+
+
+def test_a_lost_prediction_is_redone_alone_and_identically(tiny_run):
+    cfg, out, _ = tiny_run
+    run = Run(cfg, out)
+    path = run.prediction(0, "test_rearranged", "bootstrap+vae")
+    old = read_result(path)
+    path.unlink()
+    before = _mtimes(out)
+    reproduce(cfg, out, workers=1, progress=False)
+    after = _mtimes(out)
+    assert {p for p in after if after[p] != before.get(p)} == {path}
+    new = read_result(path)
+    for key in ("ttc_mean", "ttc_std", "mean_probs", "index"):
+        np.testing.assert_array_equal(new[key], old[key])
+
+
+def test_a_folder_of_other_settings_is_refused(tiny_run, tmp_path):
+    cfg, out, _ = tiny_run
+    other = load_experiment("obstacles", "quick", {**TINY, "samples": 4})
+    with pytest.raises(ValueError, match="samples"):
+        reproduce(other, out, workers=1, progress=False)
+
+
+def test_cli_lists_experiments_and_rejects_unknown_names(tmp_path):
+    cli = [sys.executable, "-m", "ppl_ood.cli", "reproduce"]
+    p = subprocess.run([*cli, "--list"], capture_output=True, text=True)
+    assert p.returncode == 0 and "textures" in p.stdout and "building" in p.stdout
+    p = subprocess.run([*cli, "texturez", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert p.returncode == 2 and "textures" in p.stderr
+    p = subprocess.run(
+        [*cli, "textures", "--preset", "huge", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode == 2 and "quick" in p.stderr
