@@ -1,5 +1,5 @@
 # The two commands of the README:
-#   make run    the main job (today: a small dataset of every environment and PNG grids of it)
+#   make run    the main job: `ppl-ood reproduce textures --preset quick` (<= 15 min), prints the table
 #   make test   install what the tests need, lint, and run the test suite (what CI runs)
 #
 # torch is installed first and pinned: on this project's machines `torch==2.13.0` is a CPU
@@ -8,10 +8,11 @@
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
-RUN_DIR ?= runs/quick
+RUN_DIR ?= runs/textures-quick
+DATA_DIR ?= runs/quick
 BIN := $(VENV)/bin
 
-.PHONY: install run test clean
+.PHONY: install run data test clean
 
 $(BIN)/.installed: pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -22,8 +23,11 @@ $(BIN)/.installed: pyproject.toml Makefile
 install: $(BIN)/.installed
 
 run: install
-	$(BIN)/ppl-ood generate --scenario all --env all --motions 200 --seed 0 --workers 2 --out $(RUN_DIR)/data
-	$(BIN)/ppl-ood show $(RUN_DIR)/data --out $(RUN_DIR)/figures
+	$(BIN)/ppl-ood reproduce textures --preset quick --seeds 1 --workers 2 --out $(RUN_DIR)
+
+data: install
+	$(BIN)/ppl-ood generate --scenario all --env all --motions 200 --seed 0 --workers 2 --out $(DATA_DIR)/data
+	$(BIN)/ppl-ood show $(DATA_DIR)/data --out $(DATA_DIR)/figures
 
 test: install
 	$(BIN)/ruff check .

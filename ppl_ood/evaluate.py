@@ -176,13 +176,24 @@ def _make_curve(
     names: tuple[str, ...],
     n: int,
     c: int,
+    ties: str = "best",
 ) -> Curve:
-    """Sort points by autonomy; of points with equal autonomy keep the most crashes averted."""
+    """Sort points by autonomy; of points with equal autonomy keep the most crashes averted.
+
+    With ``ties="mean"`` equal-autonomy points get their mean crashes averted instead (what
+    picking one of them at random gives), so that the labels do not choose among thresholds.
+    """
+    if ties not in ("best", "mean"):
+        raise ValueError(f"ties: must be 'best' or 'mean', got {ties!r}")
     autonomy = n_aut / float(n)  # (K,)
     averted = c_int / float(c)  # (K,)
     order = np.lexsort((-averted, autonomy))  # autonomy ascending, then averted descending
     autonomy, averted, betas = autonomy[order], averted[order], betas[order]
     first = np.r_[True, autonomy[1:] != autonomy[:-1]]
+    if ties == "mean":
+        group = np.cumsum(first) - 1  # (K,) group of each point
+        averted = np.bincount(group, averted) / np.bincount(group)
+        return Curve(rule, autonomy[first], averted, betas[first], names, n, c)
     return Curve(rule, autonomy[first], averted[first], betas[first], names, n, c)
 
 
@@ -509,7 +520,11 @@ def sweep(rule: RuleName | str | DecisionRule, collided: object, **inputs: objec
 
 
 def evaluate_at(
-    rule: RuleName | str | DecisionRule, betas: object, collided: object, **inputs: object
+    rule: RuleName | str | DecisionRule,
+    betas: object,
+    collided: object,
+    ties: str = "best",
+    **inputs: object,
 ) -> Curve:
     """Apply a rule at fixed thresholds (e.g. ``curve.betas`` chosen on other data).
 
@@ -517,11 +532,14 @@ def evaluate_at(
         rule: The rule.
         betas: (K,) or (K, P) thresholds.
         collided: (N, 16) or (N,) labels.
+        ties: Of thresholds that give the same autonomy here, keep the ``"best"`` crashes
+            averted, or their ``"mean"`` (for thresholds transferred from other data: then
+            these labels do not choose among them).
         **inputs: The arrays the rule consumes, each (N,).
 
     Returns:
-        A :class:`Curve` of the K points sorted by autonomy (of equal ones the best kept); it
-        covers [0, 1] only if the betas do.
+        A :class:`Curve` of the K points sorted by autonomy; it covers [0, 1] only if the
+        betas do.
     """
     r = get_rule(rule)
     y = crashed_within_2s(collided)
@@ -533,7 +551,7 @@ def evaluate_at(
     for s in range(0, len(b), 256):  # chunks bound the (K, N) mask
         m = r._apply(b[s : s + 256], x)  # (k, N)
         n_int[s : s + 256], c_int[s : s + 256] = m.sum(1), (m & y[None, :]).sum(1)
-    return _make_curve(r.name.value, len(y) - n_int, c_int, b, r.beta_names, len(y), c)
+    return _make_curve(r.name.value, len(y) - n_int, c_int, b, r.beta_names, len(y), c, ties)
 
 
 # ----------------------------------------------------------------------------- tables

@@ -268,7 +268,24 @@ def _validate(cfg: ExperimentConfig) -> None:
         raise ValueError(f"{where}: train_envs and test_envs must name at least one environment")
     for env in {*cfg.train_envs, *cfg.test_envs, *cfg.drive_envs}:
         get_env(cfg.scenario, env)  # an unknown scenario or environment lists the valid ones
-    for key in ("motions", "vae_epochs", "predictor_epochs", "batch_size", "samples", "members"):
+    overlap = sorted(set(cfg.train_envs) & set(cfg.test_envs))
+    if overlap or TRAIN_SET in cfg.test_envs:
+        raise ValueError(
+            f"{where}: test_envs must be other environments than train_envs (and not named "
+            f"{TRAIN_SET!r}, the held-out training set); shared: {overlap or [TRAIN_SET]}"
+        )
+    positive = (
+        "motions",
+        "vae_epochs",
+        "predictor_epochs",
+        "batch_size",
+        "samples",
+        "members",
+        "patience",
+        "nll_samples",
+        "mcmc_chains",
+    )
+    for key in positive:
         if getattr(cfg, key) < 1:
             raise ValueError(f"{where}: {key} must be >= 1, got {getattr(cfg, key)}")
     if cfg.samples < 2:
@@ -306,9 +323,9 @@ def reproduce(
     from ppl_ood.experiment_run import Run
 
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
-        raise ValueError(f"seeds: must be a positive integer, got {seeds!r}")
+        raise ValueError(f"seeds (--seeds): must be a positive integer, got {seeds!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers: must be a positive integer, got {workers!r}")
+        raise ValueError(f"workers (--workers): must be a positive integer, got {workers!r}")
     run = Run(cfg, Path(out), seeds=seeds, workers=workers, progress=progress)
     run.write_config()
     run.data()

@@ -112,9 +112,80 @@ def _det_nll_betas(run: Run, seed: int) -> np.ndarray | None:
     rows = _load_all(run, seed, TRAIN_SET)
     if "deterministic" not in rows or NLL_ROW not in rows:
         return None
-    d, n = rows["deterministic"], rows[NLL_ROW]
-    curve = sweep(DET_NLL, d["collided"], ttc_mean=d["ttc_mean"], nll=n["nll"])
-    return curve.betas
+    d, n = _aligned(rows["deterministic"], rows[NLL_ROW])
+    try:
+        curve = sweep(DET_NLL, d["collided"], ttc_mean=d["ttc_mean"], nll=n["nll"])
+    except ValueError:  # no crash among the held-out motions: no thresholds to choose
+        return None
+    # The envelope's end points have finite thresholds fitted to these NLLs; on a test set with
+    # higher NLLs they would still fire. Add the trivial rules so every test curve spans 0-1.
+    trivial = np.array([[-np.inf, np.inf], [np.inf, np.inf]])  # never / always intervene
+    return np.vstack([curve.betas, trivial])
+
+
+def _aligned(a: dict, b: dict) -> tuple[dict, dict]:
+    if not np.array_equal(a["index"], b["index"]):
+        raise ValueError(
+            "predictions: the deterministic and NLL files cover other motions; "
+            "delete the run's predictions folder and rerun"
+        )
+    return a, b
+
+
+#: Bootstrap replicates of the intervals over motions (single-seed runs).
+N_BOOT_MOTIONS = 200
+
+
+def _curve_of(row: str, rows: dict[str, dict], betas: np.ndarray | None) -> Curve | None:
+    """The curve of a row from the loaded files (``deterministic+nll`` from two of them)."""
+    if row != DET_NLL:
+        return _curve(row, rows[row]) if row in rows else None
+    if betas is None or "deterministic" not in rows or NLL_ROW not in rows:
+        return None
+    d, n = _aligned(rows["deterministic"], rows[NLL_ROW])
+    return evaluate_at(
+        DET_NLL, betas, d["collided"], ties="mean", ttc_mean=d["ttc_mean"], nll=n["nll"]
+    )
+
+
+def _resample(rows: dict[str, dict], idx: np.ndarray) -> dict[str, dict]:
+    out = {}
+    for row, r in rows.items():
+        m = len(r["index"])
+        out[row] = {k: v[idx] for k, v in r.items() if isinstance(v, np.ndarray) and len(v) == m}
+    return out
+
+
+def motion_intervals(
+    row: str,
+    rows: dict[str, dict],
+    betas: np.ndarray | None,
+    seed: int = 0,
+    n_boot: int = N_BOOT_MOTIONS,
+    level: float = 0.95,
+) -> tuple[list[float], list[float]] | None:
+    """Percentile-bootstrap interval (%) of crashes averted at each level, resampling motions.
+
+    For single-seed runs: it says how much the table's numbers would move with other test
+    motions from the same environment (not with other training seeds). Replicates whose curve
+    does not cover the levels (e.g. no crash drawn) are dropped.
+    """
+    n = len(next(iter(rows.values()))["index"])
+    rng = np.random.default_rng(seed)
+    vals = []
+    for _ in range(n_boot):
+        sub = _resample(rows, rng.integers(0, n, n))
+        try:
+            cv = _curve_of(row, sub, betas)
+        except ValueError:
+            continue
+        if cv is not None and _covers([cv]):
+            vals.append(100 * cv.averted_at())
+    if len(vals) < 2:
+        return None
+    a = (1 - level) / 2
+    v = np.stack(vals)
+    return np.quantile(v, a, axis=0).tolist(), np.quantile(v, 1 - a, axis=0).tolist()
 
 
 def evaluate_run(run: Run) -> dict:
@@ -126,25 +197,41 @@ def evaluate_run(run: Run) -> dict:
     for eval_set in c.eval_sets:
         curves: dict[str, list[Curve]] = {}
         scores: dict[str, list[dict]] = {}
+        loaded = {}
+        problems: list[str] = []
         for s in seeds:
-            rows = _load_all(run, s, eval_set)
-            for row, r in rows.items():
-                curves.setdefault(row, []).append(_curve(row, r))
-                scores.setdefault(row, []).append(_scores(row, r))
-            if betas[s] is not None and "deterministic" in rows and NLL_ROW in rows:
-                d, n = rows["deterministic"], rows[NLL_ROW]
-                curves.setdefault(DET_NLL, []).append(
-                    evaluate_at(
-                        DET_NLL, betas[s], d["collided"], ttc_mean=d["ttc_mean"], nll=n["nll"]
-                    )
-                )
+            loaded[s] = rows = _load_all(run, s, eval_set)
+            for row in [*rows, DET_NLL]:
+                try:
+                    cv = _curve_of(row, rows, betas[s])
+                except ValueError as e:  # e.g. no crash within 2 s among these motions
+                    problems.append(f"seed {s}, {display_name(row)}: {e}")
+                    continue
+                if cv is not None:
+                    curves.setdefault(row, []).append(cv)
+                if row in rows:
+                    scores.setdefault(row, []).append(_scores(row, rows[row]))
         order = [r for r in [*run.rows(), NLL_ROW, DET_NLL] if r in curves]
         usable = {r: curves[r] for r in order if _covers(curves[r])}
         table = averted_table({display_name(r): usable[r] for r in usable}) if usable else None
+        if table is not None and len(seeds) == 1:  # no spread over seeds: say so over motions
+            table["ci_over"] = "motions"
+            for r, trow in zip(usable, table["rows"]):
+                ci = motion_intervals(r, loaded[seeds[0]], betas[seeds[0]])
+                if ci is not None:
+                    trow["low"], trow["high"] = ci
+        elif table is not None:
+            table["ci_over"] = "seeds"
         sets[eval_set] = {
             "table": table,
             "curves": {r: [cv.to_dict() for cv in curves[r]] for r in order},
             "scores": scores,
+            "problems": problems
+            + [
+                f"{display_name(r)}: its curve does not span 50-90 % autonomy; left out"
+                for r in order
+                if r not in usable
+            ],
         }
         mc = _mcmc(run, seeds, eval_set)
         if mc:
@@ -188,7 +275,7 @@ def _mcmc(run: Run, seeds: list[int], eval_set: str) -> dict | None:
 
 
 # ----------------------------------------------------------------------------- outputs
-def _csv(sets: dict) -> str:
+def _csv(sets: dict, seeds: list[int]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     lv = [f"averted@{100 * v:g}%" for v in AUTONOMY_LEVELS]
@@ -204,7 +291,7 @@ def _csv(sets: dict) -> str:
                     [
                         eval_set,
                         display_name(row),
-                        s,
+                        seeds[s],
                         *[f"{v:.4f}" for v in vals],
                         *[sc.get(k, "") for k in keys],
                     ]
@@ -228,6 +315,16 @@ def _markdown(run: Run, sets: dict, wall: dict) -> str:
         )
         if d["table"] is not None:
             lines.append(table_markdown(d["table"]))
+            over = d["table"].get("ci_over")
+            lines.append(
+                f"[low, high]: 95 % percentile-bootstrap interval over {over}"
+                + (
+                    f" ({N_BOOT_MOTIONS} resamples of the evaluated motions)"
+                    if over == "motions"
+                    else " (mean over seeds)"
+                )
+                + ".\n"
+            )
         sc = {display_name(r): v[0] for r, v in d["scores"].items()}
         lines.append("| Method | AUROC (2 s) | AUPR (2 s) | Brier | ECE | mean TTC std (s) |")
         lines.append("|:--|--:|--:|--:|--:|--:|")
@@ -236,11 +333,12 @@ def _markdown(run: Run, sets: dict, wall: dict) -> str:
                 v.get(k) for k in ("auroc_2s", "aupr_2s", "brier_mean", "ece_mean", "ttc_std_mean")
             ]
             lines.append(
-                f"| {name} (seed 0) | "
+                f"| {name} (seed {run.all_seeds()[0]}) | "
                 + " | ".join("" if x is None else f"{x:.3f}" for x in cells)
                 + " |"
             )
         lines.append("")
+        lines += [f"Note: {p}" for p in d.get("problems", [])]
         for s, m in (d.get("mcmc") or {}).items():
             am = m["amortized_same_motions"]
             lines.append(
@@ -273,6 +371,6 @@ def write_report(run: Run) -> dict:
         "figures": figures,
     }
     _atomic_json(run.root / "metrics.json", report)
-    (run.root / "metrics.csv").write_text(_csv(sets))
+    (run.root / "metrics.csv").write_text(_csv(sets, run.all_seeds()))
     (run.root / "table.md").write_text(_markdown(run, sets, report["wall_seconds"]))
     return json.loads(json.dumps(report))

@@ -93,7 +93,6 @@ class Run:
 
         path = self.root / "config.json"
         mine = {k: v for k, v in self.cfg.to_dict().items() if k != "source"}
-        seeds = list(range(self.seeds))
         if path.is_file():
             old = json.loads(path.read_text())
             theirs = old.get("experiment", {})
@@ -103,27 +102,44 @@ class Run:
                     f"out: {self.root} holds a run of other settings (differing: {diff}); pass "
                     "another --out, or remove that folder to start again"
                 )
-            seeds = sorted(set(seeds) | set(old.get("seeds", [])))
+            done = old.get("seeds", [])
+        else:
+            done = []
         _atomic_json(
             path,
             {
                 "experiment": mine,
-                "seeds": seeds,
+                "seeds": done,
                 "versions": package_versions(),
                 "source": self.cfg.source,
             },
         )
 
+    def mark_done(self, seed: int) -> None:
+        """Record in ``config.json`` that every prediction of ``seed`` is finished."""
+        path = self.root / "config.json"
+        conf = json.loads(path.read_text())
+        conf["seeds"] = sorted(set(conf.get("seeds", [])) | {seed})
+        _atomic_json(path, conf)
+
     def all_seeds(self) -> list[int]:
-        """Every seed this folder holds results for (from ``config.json``)."""
+        """The seeds whose predictions are all finished (from ``config.json``)."""
         return json.loads((self.root / "config.json").read_text())["seeds"]
 
     def _run(self, stage: str, tasks: list[tuple[str, dict]]) -> list[dict]:
+        import torch
+
         from ppl_ood.experiment_tasks import run_task
         from ppl_ood.parallel import run_tasks
 
+        threads = torch.get_num_threads()  # in-process tasks (one worker) set one thread
         t0 = time.perf_counter()
-        out = run_tasks(run_task, tasks, workers=self.workers, desc=stage, progress=self.progress)
+        try:
+            out = run_tasks(
+                run_task, tasks, workers=self.workers, desc=stage, progress=self.progress
+            )
+        finally:
+            torch.set_num_threads(threads)
         self._time(stage, time.perf_counter() - t0)
         return out
 
@@ -279,6 +295,7 @@ class Run:
                 )
             )
         self._run(f"predict (seed {seed})", tasks)
+        self.mark_done(seed)
 
     def drive_row(self) -> str:
         """The family whose uncertainty colours the drive figure (a stochastic one if any)."""
@@ -293,6 +310,8 @@ class Run:
         t0 = time.perf_counter()
         for env in c.drive_envs:
             path = self.drive_file(env)
+            from ppl_ood.experiment_tasks import checkpoint_sha256, stored_request
+
             request = {
                 "env": env,
                 "steps": c.drive_steps,
@@ -300,9 +319,9 @@ class Run:
                 "family": self.drive_row(),
                 "samples": c.samples,
                 "ttc": c.ttc,
+                "family_sha256": checkpoint_sha256(self.checkpoint(0, self.drive_row())),
+                "vae_sha256": checkpoint_sha256(self.checkpoint(0, "vae")),
             }
-            from ppl_ood.experiment_tasks import stored_request
-
             if path.is_file() and stored_request(path) == json.loads(json.dumps(request)):
                 continue
             _drive_and_predict(self, env, request, path)

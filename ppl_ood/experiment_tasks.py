@@ -57,21 +57,66 @@ def read_result(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
+#: Spec keys that name files: requests hold their SHA-256 instead, so that a moved run folder
+#: is still recognised and a remade checkpoint or data file is not.
+_DATA_KEYS = ("files", "train_files")
+_CHECKPOINT_KEYS = ("predictor", "vae")
+
+
+def checkpoint_sha256(path: str | Path) -> str:
+    """SHA-256 of a checkpoint folder's weights file (``model.safetensors``)."""
+    from ppl_ood.checkpoint import TENSOR_FILE
+    from ppl_ood.config import sha256_file
+
+    return sha256_file(Path(path) / TENSOR_FILE)
+
+
 def _request(spec: dict) -> dict:
-    return {k: v for k, v in spec.items() if k not in ("out", "progress")}
+    """What a result depends on: the spec without its output and with hashes for paths."""
+    from ppl_ood.config import sha256_file
+
+    req = {}
+    for k, v in spec.items():
+        if k in ("out", "progress"):
+            continue
+        if k in _DATA_KEYS:
+            req[k + "_sha256"] = [sha256_file(f) for f in v]
+        elif k in _CHECKPOINT_KEYS:
+            req[k + "_sha256"] = None if v is None else checkpoint_sha256(v)
+        else:
+            req[k] = v
+    return json.loads(json.dumps(req, sort_keys=True))
 
 
 def _done(spec: dict) -> bool:
-    return Path(spec["out"]).is_file() and stored_request(spec["out"]) == json.loads(
-        json.dumps(_request(spec), sort_keys=True)
-    )
+    return Path(spec["out"]).is_file() and stored_request(spec["out"]) == _request(spec)
 
 
 def _load(files: list[str], indices: list[int] | None = None):
-    from ppl_ood.data.loader import load_motions
+    """The motions at ``indices`` of the concatenated ``files`` (only those rows are read)."""
+    from ppl_ood.data.loader import Motions, load_motions
+    from ppl_ood.data.storage import open_motions, read_motions
 
-    m = load_motions(files)
-    return m if indices is None else m.subset(indices)
+    if indices is None:
+        return load_motions(files)
+    idx = np.asarray(indices, dtype=np.int64)
+    if np.any(np.diff(idx) <= 0):
+        raise ValueError("indices: must be strictly increasing motion indices")
+    parts, start = [], 0
+    for f in files:
+        with open_motions(f) as h:
+            n = int(h["images"].shape[0])
+        local = idx[(idx >= start) & (idx < start + n)] - start
+        if len(local):
+            parts.append(read_motions(f, rows=local))
+        start += n
+    if len(idx) and (idx[0] < 0 or idx[-1] >= start):
+        raise ValueError(f"indices: must lie in [0, {start}) for these files")
+    cat = {
+        k: np.concatenate([getattr(p, k) for p in parts])
+        for k in ("images", "actions", "collided", "env")
+    }
+    return Motions.from_arrays(cat["images"], cat["actions"], cat["collided"], cat["env"])
 
 
 # ----------------------------------------------------------------------------- training
@@ -91,15 +136,34 @@ def checkpoint_matches(spec: dict, model_config: dict, train_config: dict) -> bo
         return False
     got = {k: v for k, v in (meta.get("train_config") or {}).items() if k not in _TRAIN_IGNORED}
     want = {k: v for k, v in train_config.items() if k not in _TRAIN_IGNORED}
-    files = (meta.get("provenance") or {}).get("files") or []
-    sums = [f.get("sha256") for f in files]
-    extra = (meta.get("provenance") or {}).get("recon_of")
+    prov = meta.get("provenance") or {}
+    sums = [f.get("sha256") for f in prov.get("files") or []]
+    vae = spec.get("vae")
     return (
         meta.get("config") == model_config
         and got == want
         and sums == _expected_checksums(spec["train_files"])
-        and extra == spec.get("vae")
+        and prov.get("recon_of_sha256") == (None if vae is None else checkpoint_sha256(vae))
     )
+
+
+def _drop_stale_resume(out: Path, train_config: dict) -> None:
+    """Remove a resume state of other training settings (it would be continued otherwise)."""
+    import shutil
+
+    from ppl_ood.checkpoint import CheckpointError, read_metadata
+    from ppl_ood.inference.fit import RESUME_DIR
+
+    resume = out / RESUME_DIR
+    if not resume.is_dir():
+        return
+    try:
+        got = read_metadata(resume).get("train_config") or {}
+    except (CheckpointError, OSError, ValueError):
+        got = None
+    strip = lambda d: {k: v for k, v in d.items() if k not in _TRAIN_IGNORED}  # noqa: E731
+    if got is None or strip(got) != strip(train_config) or (out / "meta.json").is_file():
+        shutil.rmtree(resume)
 
 
 def reconstruct(vae, images, seed: int, chunk: int = 1024):
@@ -154,6 +218,7 @@ def train_task(spec: dict) -> dict:
         progress=spec.get("progress", False),
     )
     if spec["kind"] == "vae":
+        pyro.set_rng_seed(spec["seed"])  # seeds the initial weights, as ``ppl-ood train vae``
         model = VAE()
     else:
         options = {"seed": spec["seed"]}
@@ -163,14 +228,18 @@ def train_task(spec: dict) -> dict:
     if checkpoint_matches(spec, model.config(), cfg.to_dict()):
         return {"out": spec["out"], "skipped": True}
     t0 = time.perf_counter()
+    # A finished checkpoint of other settings, or a resume state of other settings: start over.
+    # (A resume state of these settings is continued: an interrupted run loses no epoch.)
+    _drop_stale_resume(Path(spec["out"]), cfg.to_dict())
     train, val = _load(spec["train_files"]).split(spec["val_fraction"], seed=spec["seed"])
     prov = provenance(spec["train_files"])
     if spec.get("vae"):
         vae = load_vae(spec["vae"])
         train.images = reconstruct(vae, train.images, seed=spec["seed"])
         val.images = reconstruct(vae, val.images, seed=spec["seed"] + 1)
-        prov["recon_of"] = spec["vae"]
-    pyro.set_rng_seed(spec["seed"])
+        prov["recon_of_sha256"] = checkpoint_sha256(spec["vae"])
+    if spec["kind"] != "vae":  # the VAE's stream was seeded before its weights were drawn
+        pyro.set_rng_seed(spec["seed"])
     if spec["kind"] == "vae":
         rec = train_vae(model, train, val, cfg, out_dir=spec["out"], resume=True, provenance=prov)
     else:

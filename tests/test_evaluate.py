@@ -415,3 +415,24 @@ def test_crash_label_is_step_seven_of_collided():
     collided[0, CRASH_STEP_2S:] = 1  # crash at 2 s
     collided[1, CRASH_STEP_2S + 1 :] = 1  # crash just after 2 s
     np.testing.assert_array_equal(crashed_within_2s(collided), [True, False, False])
+
+
+def test_evaluate_at_mean_ties_do_not_let_the_labels_choose():
+    # Two thresholds give the same autonomy on this data but avert different crashes: "best"
+    # keeps the better one (chosen by these labels), "mean" their average.
+    y = np.zeros((4, 16))
+    y[[0, 1], 7:] = 1
+    nll = np.array([5.0, 1.0, 3.0, 0.0])
+    mu = np.array([4.0, 1.0, 4.0, 4.0])  # only motion 1 trips the deterministic rule at beta_mu=0
+    betas = np.array([[0.0, np.inf], [-np.inf, 4.0]])  # each intervenes on exactly one motion
+    best = evaluate_at("deterministic+nll", betas, y, ttc_mean=mu, nll=nll)
+    mean = evaluate_at("deterministic+nll", betas, y, ties="mean", ttc_mean=mu, nll=nll)
+    assert best.autonomy.tolist() == mean.autonomy.tolist() == [0.75]
+    assert best.averted.tolist() == [0.5] and mean.averted.tolist() == [0.5]
+    betas = np.array([[0.0, np.inf], [-np.inf, 2.0]])  # motion 1 (crash) or motion 2 (no crash)
+    nll2 = np.array([0.0, 0.0, 3.0, 0.0])
+    best = evaluate_at("deterministic+nll", betas, y, ttc_mean=mu, nll=nll2)
+    mean = evaluate_at("deterministic+nll", betas, y, ties="mean", ttc_mean=mu, nll=nll2)
+    assert best.averted.tolist() == [0.5] and mean.averted.tolist() == [0.25]
+    with pytest.raises(ValueError, match="ties"):
+        evaluate_at("deterministic+nll", betas, y, ties="worst", ttc_mean=mu, nll=nll2)

@@ -212,3 +212,12 @@ def test_cli_lists_experiments_and_rejects_unknown_names(tmp_path):
         text=True,
     )
     assert p.returncode == 2 and "quick" in p.stderr
+
+
+def test_a_test_environment_that_is_also_trained_on_is_refused(tmp_path):
+    src = load_experiment("textures", "quick").source
+    text = open(src).read().replace('test_envs = ["test"]', 'test_envs = ["train_a"]')
+    mine = tmp_path / "leaky.toml"
+    mine.write_text(text)
+    with pytest.raises(ValueError, match="test_envs must be other environments"):
+        load_experiment(mine, "quick")

@@ -1,0 +1,175 @@
+r"""Build the results page (``docs/results.md``) from finished ``ppl-ood reproduce`` run folders.
+
+For every run folder given it copies the measured tables (``table.md``) and the figures into
+the page's folder, and puts the paper's tables beside them for comparison. Nothing is typed in by
+hand except the paper's own numbers (``PAPER_TABLES``, transcribed from McAllister et al. 2019,
+Table I and the appendix table), which are labelled as such.
+
+Usage::
+
+    python scripts/results_page.py runs/textures-paper runs/textures-quick \
+        runs/obstacles-quick runs/building-quick --out docs/results.md
+    python scripts/results_page.py --tiny --out /tmp/o.json   # a tiny run, then its page
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+LEVELS = ["50%", "60%", "70%", "80%", "90%"]
+
+#: The paper's Table I (real car, test building, 29,138 motions) and its appendix table (the
+#: training building): crashes averted (%) at each autonomy level.
+PAPER_TABLES = {
+    "Table I (real car, test building)": {
+        "NLL": [23.6, 18.2, 13.3, 8.8, 7.6],
+        "BBB": [83.2, 79.9, 76.5, 69.1, 56.3],
+        "BBB + VAE": [89.1, 85.3, 79.5, 70.9, 56.1],
+        "Bootstrap": [89.6, 86.2, 81.7, 75.3, 65.2],
+        "Bootstrap + VAE": [91.4, 87.8, 83.0, 76.6, 64.0],
+        "Concrete dropout": [82.0, 78.5, 74.9, 69.4, 56.8],
+        "Concrete dropout + VAE": [88.9, 84.5, 79.1, 70.9, 56.6],
+        "Deterministic": [85.3, 80.0, 73.9, 64.9, 50.7],
+        "Deterministic + NLL": [81.3, 73.3, 62.0, 35.5, 7.6],
+        "Deterministic + VAE": [87.5, 81.8, 76.1, 66.8, 50.8],
+    },
+    "Appendix table (real car, training building)": {
+        "NLL": [18.3, 13.7, 9.7, 6.1, 2.9],
+        "BBB": [95.4, 94.4, 93.5, 92.6, 90.4],
+        "BBB + VAE": [99.9, 99.4, 98.5, 97.0, 91.4],
+        "Bootstrap": [100.0, 99.9, 99.5, 97.8, 92.5],
+        "Bootstrap + VAE": [99.8, 99.4, 98.5, 96.6, 93.0],
+        "Concrete dropout": [95.3, 94.3, 93.4, 92.5, 91.1],
+        "Concrete dropout + VAE": [100.0, 99.8, 98.6, 97.1, 90.9],
+        "Deterministic": [100.0, 100.0, 99.6, 96.0, 88.7],
+        "Deterministic + NLL": [100.0, 99.9, 99.5, 96.0, 88.7],
+        "Deterministic + VAE": [99.9, 99.5, 97.5, 91.9, 86.0],
+    },
+}
+
+
+def _paper_table(title: str) -> str:
+    rows = PAPER_TABLES[title]
+    lines = [
+        f"**The paper's {title}** (crashes averted, %)\n",
+        "| Method | " + " | ".join(LEVELS) + " |",
+        "|:--" + "|--:" * len(LEVELS) + "|",
+    ]
+    lines += [f"| {m} | " + " | ".join(f"{v:.1f}" for v in vals) + " |" for m, vals in rows.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _vae_effect(metrics: dict) -> list[str]:
+    """Per test set: how many families gain from the VAE at each autonomy level (measured)."""
+    out = []
+    for eval_set, d in metrics["sets"].items():
+        table = d.get("table")
+        if not table:
+            continue
+        by = {r["method"]: r["averted"] for r in table["rows"]}
+        gains = []
+        for m, vals in by.items():
+            if m + " + VAE" in by:
+                diff = [b - a for a, b in zip(vals, by[m + " + VAE"])]
+                gains.append(f"{m} {'/'.join(f'{x:+.1f}' for x in diff)}")
+        if gains:
+            out.append(
+                f"- `{eval_set}`: + VAE minus without, at 50/60/70/80/90 %: " + "; ".join(gains)
+            )
+    return out
+
+
+def build_page(runs: list[Path], out: Path) -> str:
+    """Write the page to ``out`` (figures under ``out``'s folder ``results/``); return it."""
+    fig_root = out.parent / "results"
+    parts = [
+        "# Results\n",
+        "Measured by `ppl-ood reproduce` (commands below); this page is written by "
+        "`scripts/results_page.py` from the run folders. Crashes averted (%) at each "
+        "autonomy level; [low, high] are 95 % bootstrap intervals (see each table's note). "
+        "The paper's tables are shown for comparison: they come from its real-car "
+        "experiment (our `building` experiment is its simulated stand-in); for the "
+        "simulated textures and obstacles experiments the paper gives only curves "
+        "(Figs. 4 and 6).\n",
+    ]
+    for run in runs:
+        metrics = json.loads((run / "metrics.json").read_text())
+        exp = metrics["experiment"]
+        wall = metrics["wall_seconds"]
+        dest = fig_root / run.name
+        dest.mkdir(parents=True, exist_ok=True)
+        parts.append(f"## {exp['name']}, preset `{exp['preset']}` (`{run.name}`)\n")
+        parts.append(
+            f"`ppl-ood reproduce {exp['name']} --preset {exp['preset']} --seeds "
+            f"{len(metrics['seeds'])} --out {run}`; wall time {wall['total'] / 60:.1f} min "
+            "(" + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items() if k != "total") + ").\n"
+        )
+        table = (run / "table.md").read_text().split("\n", 1)[1]  # drop its title line
+        parts.append(table.replace("\n## ", "\n### "))
+        effect = _vae_effect(metrics)
+        if effect:
+            parts.append("What the VAE changes (measured, points of crashes averted):\n")
+            parts.append("\n".join(effect) + "\n")
+        for name, path in sorted(metrics.get("figures", {}).items()):
+            src = run / "figures" / Path(path).name  # the run folder may have moved
+            shutil.copyfile(src, dest / src.name)
+            rel = (dest / src.name).relative_to(out.parent)
+            parts.append(f"![{exp['name']} {name}]({rel.as_posix()})\n")
+    parts.append("## The paper's tables\n")
+    parts += [_paper_table(t) for t in PAPER_TABLES]
+    page = "\n".join(parts)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(page)
+    return page
+
+
+def _tiny(work: Path) -> Path:
+    from ppl_ood.experiment import load_experiment, reproduce
+
+    tiny = {
+        "motions": 40,
+        "vae_epochs": 1,
+        "predictor_epochs": 1,
+        "samples": 3,
+        "members": 2,
+        "test_motions": 16,
+        "train_eval_motions": 8,
+        "nll_samples": 2,
+        "mcmc_motions": 0,
+        "recon_images": 1,
+        "latent_images": 3,
+        "latent_samples": 2,
+    }
+    run = work / "textures-tiny"
+    reproduce(load_experiment("textures", "quick", tiny), run, workers=1, progress=False)
+    return run
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the arguments and write the page."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="*", type=Path, help="finished run folders")
+    parser.add_argument("--out", type=Path, required=True, help="the page (e.g. docs/results.md)")
+    parser.add_argument("--tiny", action="store_true", help="make a tiny run first (smoke test)")
+    ns = parser.parse_args(argv)
+    runs = list(ns.runs)
+    out = ns.out
+    if ns.tiny:
+        runs.append(_tiny(ns.out.parent / "results_tiny"))
+        out = ns.out.with_suffix(".md") if ns.out.suffix != ".md" else ns.out
+    missing = [str(r) for r in runs if not (r / "metrics.json").is_file()]
+    if not runs or missing:
+        parser.error(f"pass finished run folders (with metrics.json); missing: {missing}")
+    build_page(runs, out)
+    if ns.out != out:  # --tiny with a non-.md --out (the test harness): also leave that file
+        ns.out.write_text(json.dumps({"page": str(out)}))
+    print(f"results_page: wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
