@@ -41,7 +41,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         result = args.handler(args)
     except KeyboardInterrupt:
-        print("ppl-ood: interrupted; finished work is kept (rerun with --resume)", file=sys.stderr)
+        how = "the same command" if args.command == "reproduce" else "with --resume"
+        print(f"ppl-ood: interrupted; finished work is kept (rerun {how})", file=sys.stderr)
         return 130
     except (UserError, ValueError, FileNotFoundError, PermissionError, OSError) as err:
         print(f"ppl-ood {args.command}: error: {err}", file=sys.stderr)

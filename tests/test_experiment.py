@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 
+from ppl_ood.cli import main as cli_main
 from ppl_ood.evaluate import Curve, evaluate_at, sweep
 from ppl_ood.experiment import (
     ExperimentConfig,
@@ -42,7 +43,31 @@ TINY = {
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
     cfg = load_experiment("obstacles", "quick", TINY)
+    # A predictor trained beforehand by `ppl-ood train` with the same settings is this run's
+    # checkpoint (the README says so): train one, then check that reproduce keeps it.
+    run = Run(cfg, out)
+    run.write_config()
+    run.data()
+    ck = run.checkpoint(0, "deterministic")
+    args = [
+        "train",
+        "predictor",
+        "--family",
+        "deterministic",
+        "--data",
+        *run.train_files(),
+        "--epochs",
+        "1",
+        "--seed",
+        "0",
+        "--out",
+        str(ck),
+        "--no-progress",
+    ]
+    assert cli_main(args) == 0
+    cli_made = (ck / "model.safetensors").stat().st_mtime_ns
     report = reproduce(cfg, out, workers=1, progress=False)
+    assert (ck / "model.safetensors").stat().st_mtime_ns == cli_made
     return cfg, out, report
 
 
