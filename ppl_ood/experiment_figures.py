@@ -24,18 +24,10 @@ from ppl_ood.experiment_run import NLL_ROW, Run
 
 
 def read_images(files: list[str], indices: list[int]) -> np.ndarray:
-    """uint8 (N, 36, 64, 3) images at ``indices`` of the concatenation of ``files``."""
-    from ppl_ood.data.storage import read_motions
-    from ppl_ood.experiment_run import _num_motions
+    """uint8 (N, 36, 64, 3) images at (increasing) ``indices`` of the concatenated ``files``."""
+    from ppl_ood.experiment_tasks import read_rows
 
-    sizes = np.cumsum([0] + [_num_motions(Path(f)) for f in files])
-    idx = np.asarray(indices, dtype=np.int64)
-    out = []
-    for k, f in enumerate(files):
-        local = idx[(idx >= sizes[k]) & (idx < sizes[k + 1])] - sizes[k]
-        if len(local):
-            out.append(read_motions(f, rows=np.sort(local)).images)
-    return np.concatenate(out)
+    return read_rows(files, sorted(indices))["images"]
 
 
 def _reconstructions(run: Run, vae) -> np.ndarray:

@@ -92,13 +92,17 @@ def _done(spec: dict) -> bool:
     return Path(spec["out"]).is_file() and stored_request(spec["out"]) == _request(spec)
 
 
-def _load(files: list[str], indices: list[int] | None = None):
-    """The motions at ``indices`` of the concatenated ``files`` (only those rows are read)."""
-    from ppl_ood.data.loader import Motions, load_motions
+def read_rows(files: list[str], indices: list[int]) -> dict[str, np.ndarray]:
+    """The stored arrays at ``indices`` of the concatenated ``files`` (only those rows read).
+
+    Returns:
+        ``images`` uint8 (N, 36, 64, 3), ``actions`` (N, 16), ``collided`` (N, 16), ``env`` (N,).
+
+    Raises:
+        ValueError: If ``indices`` are not strictly increasing or lie outside the files.
+    """
     from ppl_ood.data.storage import open_motions, read_motions
 
-    if indices is None:
-        return load_motions(files)
     idx = np.asarray(indices, dtype=np.int64)
     if np.any(np.diff(idx) <= 0):
         raise ValueError("indices: must be strictly increasing motion indices")
@@ -112,11 +116,18 @@ def _load(files: list[str], indices: list[int] | None = None):
         start += n
     if len(idx) and (idx[0] < 0 or idx[-1] >= start):
         raise ValueError(f"indices: must lie in [0, {start}) for these files")
-    cat = {
-        k: np.concatenate([getattr(p, k) for p in parts])
-        for k in ("images", "actions", "collided", "env")
-    }
-    return Motions.from_arrays(cat["images"], cat["actions"], cat["collided"], cat["env"])
+    keys = ("images", "actions", "collided", "env")
+    return {k: np.concatenate([getattr(p, k) for p in parts]) for k in keys}
+
+
+def _load(files: list[str], indices: list[int] | None = None):
+    """The motions at ``indices`` of the concatenated ``files`` as torch ``Motions``."""
+    from ppl_ood.data.loader import Motions, load_motions
+
+    if indices is None:
+        return load_motions(files)
+    r = read_rows(files, indices)
+    return Motions.from_arrays(r["images"], r["actions"], r["collided"], r["env"])
 
 
 # ----------------------------------------------------------------------------- training
