@@ -353,6 +353,23 @@ def _markdown(run: Run, sets: dict, wall: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def training_seconds(run: Run) -> dict[str, float]:
+    """Seconds each model's training took, from its checkpoint record (``seed_<s>/<model>``)."""
+    from ppl_ood.checkpoint import CheckpointError, read_metadata
+
+    out = {}
+    for s in run.all_seeds():
+        models = ["vae", *run.cfg.families, *(f + RECON_SUFFIX for f in run.cfg.recon_families)]
+        for m in models:
+            try:
+                rec = read_metadata(run.checkpoint(s, m)).get("record") or {}
+            except (CheckpointError, OSError, ValueError):
+                continue
+            if rec.get("seconds") is not None:
+                out[f"seed_{s}/{m}"] = float(rec["seconds"])
+    return out
+
+
 def write_report(run: Run) -> dict:
     """Evaluate the run and write ``metrics.json``, ``metrics.csv``, ``table.md`` and figures."""
     from ppl_ood.experiment_figures import write_figures
@@ -360,6 +377,7 @@ def write_report(run: Run) -> dict:
 
     t0 = time.perf_counter()
     sets = evaluate_run(run)
+    training = training_seconds(run)
     figures = write_figures(run, sets)
     run._time("report", time.perf_counter() - t0)
     wall = run.timings()
@@ -367,10 +385,16 @@ def write_report(run: Run) -> dict:
         "experiment": run.cfg.to_dict(),
         "seeds": run.all_seeds(),
         "wall_seconds": wall | {"total": sum(wall.values())},
+        "training_seconds": training,
         "sets": sets,
         "figures": figures,
     }
     _atomic_json(run.root / "metrics.json", report)
     (run.root / "metrics.csv").write_text(_csv(sets, run.all_seeds()))
-    (run.root / "table.md").write_text(_markdown(run, sets, report["wall_seconds"]))
+    (run.root / "table.md").write_text(
+        _markdown(run, sets, report["wall_seconds"])
+        + "Training time recorded in each checkpoint (s; also when trained by `ppl-ood train`): "
+        + ", ".join(f"{k} {v:.0f}" for k, v in training.items())
+        + "\n"
+    )
     return json.loads(json.dumps(report))
