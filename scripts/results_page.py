@@ -83,8 +83,12 @@ def _vae_effect(metrics: dict) -> list[str]:
     return out
 
 
-def build_page(runs: list[Path], out: Path) -> str:
-    """Write the page to ``out`` (figures under ``out``'s folder ``results/``); return it."""
+def build_page(runs: list[Path], out: Path, notes: Path | None = None) -> str:
+    """Write the page to ``out`` (figures under ``out``'s folder ``results/``); return it.
+
+    ``notes``: an optional Markdown file (how the runs were made, what the numbers show) put
+    after the introduction.
+    """
     fig_root = out.parent / "results"
     parts = [
         "# Results\n",
@@ -96,6 +100,8 @@ def build_page(runs: list[Path], out: Path) -> str:
         "simulated textures and obstacles experiments the paper gives only curves "
         "(Figs. 4 and 6).\n",
     ]
+    if notes is not None:
+        parts.append(notes.read_text())
     for run in runs:
         metrics = json.loads((run / "metrics.json").read_text())
         exp = metrics["experiment"]
@@ -154,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="*", type=Path, help="finished run folders")
     parser.add_argument("--out", type=Path, required=True, help="the page (e.g. docs/results.md)")
+    parser.add_argument("--notes", type=Path, default=None, help="Markdown to include (optional)")
     parser.add_argument("--tiny", action="store_true", help="make a tiny run first (smoke test)")
     ns = parser.parse_args(argv)
     runs = list(ns.runs)
@@ -164,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     missing = [str(r) for r in runs if not (r / "metrics.json").is_file()]
     if not runs or missing:
         parser.error(f"pass finished run folders (with metrics.json); missing: {missing}")
-    build_page(runs, out)
+    build_page(runs, out, ns.notes)
     if ns.out != out:  # --tiny with a non-.md --out (the test harness): also leave that file
         ns.out.write_text(json.dumps({"page": str(out)}))
     print(f"results_page: wrote {out}", file=sys.stderr)
