@@ -145,7 +145,7 @@ class ExperimentConfig:
 
 
 _HEAD = ("name", "description", "scenario", "train_envs", "test_envs")
-_SETTINGS = {f.name: f for f in dataclasses.fields(ExperimentConfig)} | {}
+_SETTINGS = {f.name: f for f in dataclasses.fields(ExperimentConfig)}
 _SETTING_NAMES = tuple(n for n in _SETTINGS if n not in (*_HEAD, "preset", "source"))
 
 
