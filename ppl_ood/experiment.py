@@ -34,7 +34,6 @@ early stopping, never fitted).
 from __future__ import annotations
 
 import dataclasses
-import json
 import tomllib
 from dataclasses import dataclass, field
 from enum import Enum
@@ -326,7 +325,7 @@ def reproduce(
         raise ValueError(f"seeds (--seeds): must be a positive integer, got {seeds!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers (--workers): must be a positive integer, got {workers!r}")
-    run = Run(cfg, Path(out), seeds=seeds, workers=workers, progress=progress)
+    run = Run(cfg, Path(out), workers=workers, progress=progress)
     run.write_config()
     run.data()
     for seed in range(seeds):
@@ -334,8 +333,3 @@ def reproduce(
         run.predict(seed)
     run.drives()
     return write_report(run)
-
-
-def read_config(out: str | Path) -> dict:
-    """The ``config.json`` of a run folder."""
-    return json.loads((Path(out) / "config.json").read_text())

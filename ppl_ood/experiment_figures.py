@@ -71,7 +71,9 @@ def _latents(run: Run, vae):
 
     c = run.cfg
     files, held_out = run.eval_indices(TRAIN_SET, 0)
-    n = sum(_n(f) for f in files)
+    from ppl_ood.experiment_run import _num_motions
+
+    n = sum(_num_motions(Path(f)) for f in files)
     fit_idx, _ = split_indices(n, c.val_fraction, 0)
     rng = np.random.default_rng(c.data_seed)
     groups = {"train (fitted)": (files, np.sort(rng.choice(fit_idx, c.latent_images, False)))}
@@ -88,12 +90,6 @@ def _latents(run: Run, vae):
                 mu[:, None] + sd[:, None] * torch.randn(len(mu), c.latent_samples, mu.shape[1])
             ).numpy()
     return latent_map_figure(latents, title=f"{c.name}: t-SNE of sampled latents")
-
-
-def _n(path: str) -> int:
-    from ppl_ood.experiment_run import _num_motions
-
-    return _num_motions(Path(path))
 
 
 def _drives(run: Run):

@@ -43,15 +43,14 @@ class Run:
     Args:
         cfg: The resolved experiment.
         root: The run folder.
-        seeds: Number of training seeds.
         workers: Worker processes.
         progress: Show tqdm bars.
     """
 
     def __init__(
-        self, cfg: ExperimentConfig, root: Path, seeds: int = 1, workers: int = 2, progress=True
+        self, cfg: ExperimentConfig, root: Path, workers: int = 2, progress: bool = True
     ) -> None:
-        self.cfg, self.root, self.seeds = cfg, Path(root), seeds
+        self.cfg, self.root = cfg, Path(root)
         self.workers, self.progress = workers, progress
 
     # ------------------------------------------------------------------ paths
