@@ -22,9 +22,11 @@ from pathlib import Path
 import numpy as np
 import pyro
 import torch
-from ppl_ood.inference.fit import validation_seed
-from ppl_ood.inference.records import TrainConfig, TrainRecord
 from torch import Tensor
+
+from ppl_ood.inference.fit import validation_seed
+from ppl_ood.inference.fit_family import family_val_fn, fit_family
+from ppl_ood.inference.records import TrainConfig, TrainRecord
 
 MEMBERS_DIR = "members"
 """Sub-folder of ``out_dir`` that holds one checkpoint folder per ensemble member."""
@@ -59,7 +61,6 @@ def _member_task(
     Returns:
         ``(record dict, flat weights (P,))``.
     """
-    from ppl_ood.inference.svi import fit_family
     from ppl_ood.models.families import get_family
 
     threads = torch.get_num_threads()
@@ -90,7 +91,7 @@ def _member_task(
             desc=f"member {k}",
         )
         if mdir is not None:
-            from ppl_ood.checkpoint import save_family
+            from ppl_ood.models.io import save_family
 
             save_family(mdir, member, rec, train_config=cfg)
         return rec.to_dict(), member.loc.detach().numpy().copy()
@@ -149,8 +150,6 @@ def train_ensemble(
         ``best_val_loss`` is the predictive NLL of the whole ensemble on the validation set,
         and whose ``members`` holds every member's record.
     """
-    from ppl_ood.inference.svi import family_val_fn
-
     from ppl_ood.parallel import run_tasks
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:

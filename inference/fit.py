@@ -27,12 +27,12 @@ from pathlib import Path
 import numpy as np
 import pyro
 import torch
-from ppl_ood.inference.optim import FusedAdam
-from ppl_ood.inference.records import TrainConfig, TrainRecord
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from ppl_ood.checkpoint import META_FILE, load_checkpoint, save_checkpoint
+from ppl_ood.inference.optim import FusedAdam
+from ppl_ood.inference.records import TrainConfig, TrainRecord
 
 RESUME_DIR = "resume"
 """Sub-folder of ``out_dir`` that holds the resume checkpoint of a run."""

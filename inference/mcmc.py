@@ -48,6 +48,9 @@ from typing import Any
 
 import pyro
 import torch
+from torch import Tensor
+
+from ppl_ood.config import choose
 from ppl_ood.inference.hmc import (
     BatchedHMC,
     find_mode,
@@ -56,9 +59,6 @@ from ppl_ood.inference.hmc import (
     run_nuts,
     standard_potential,
 )
-from torch import Tensor
-
-from ppl_ood.config import choose
 
 __all__ = [
     "BatchedHMC",

@@ -8,13 +8,13 @@ r"""The posterior predictive of eq. ``our_integral``: one entry point for every 
 
 :func:`posterior_predictive` queries :func:`~ppl_ood.models.joint.joint_model` with
 :class:`pyro.infer.Predictive`; the only line that depends on the encoder posterior
-(:class:`EncoderPosterior`) is how ``z`` is given:
+(a registered :class:`~ppl_ood.inference.encoders.EncoderPosterior`) is how ``z`` is given:
 
-* ``amortized``: a guide, :func:`~ppl_ood.models.joint.amortized_guide` (the VAE's
+* as a guide, :func:`~ppl_ood.models.joint.amortized_guide` (``amortized``: the VAE's
   :math:`q_\phi(z \mid x^*)`, the paper's method);
-* ``mcmc``: ``posterior_samples={"z": ...}`` from
-  :func:`~ppl_ood.inference.mcmc.mcmc_encoder_posterior`;
-* ``none``: no VAE; the predictor reads x* directly (the paper's "without VAE" rows).
+* as ``posterior_samples={"z": ...}`` of shape (S, B, D) (``mcmc`` and any encoder that draws
+  its own z);
+* not at all (``none``: no VAE; the predictor reads x* directly, the "without VAE" rows).
 
 The S weight draws of the family enter the same way in every case (a point mass per particle),
 and everything after ``z`` (decode, predictor, time to collision, mean and std) is shared.
@@ -33,36 +33,22 @@ Images: float32 (B, 3, 36, 64) in [0, 1], channels first (what ``load_motions`` 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
 from typing import Any
 
 import numpy as np
 import pyro
 import pyro.poutine as poutine
 import torch
-from ppl_ood.models.families.base import WEIGHT_SITE
-from ppl_ood.models.joint import DecodeMode, amortized_guide, joint_model
-from ppl_ood.models.validate import validate_batch, validate_num_samples
 from pyro.infer import Predictive
 from pyro.poutine.util import prune_subsample_sites
 from torch import Tensor
 
 from ppl_ood.config import choose
-from ppl_ood.risk import TTCMethod, time_to_collision
-
-
-class EncoderPosterior(str, Enum):
-    r"""Where the posterior over the VAE latent :math:`p(z \mid x^*)` comes from."""
-
-    AMORTIZED = "amortized"
-    """The VAE's recognition network :math:`q_\\phi(z \\mid x^*)` (the paper's method)."""
-
-    MCMC = "mcmc"
-    """HMC on :math:`p(z)\\,p_\\theta(x^* \\mid z)` started at the encoder mean
-    (:mod:`ppl_ood.inference.mcmc`); slower, no amortisation error."""
-
-    NONE = "none"
-    """No VAE: the predictor reads x* itself (prior Bayesian-network baselines)."""
+from ppl_ood.evaluation.ttc import TTCMethod, time_to_collision
+from ppl_ood.inference.encoders import EncoderPosterior, get_encoder
+from ppl_ood.models.families.base import WEIGHT_SITE
+from ppl_ood.models.joint import DecodeMode, amortized_guide, joint_model
+from ppl_ood.models.validate import validate_batch, validate_num_samples
 
 
 class SinglePassPredictive(Predictive):
@@ -107,12 +93,16 @@ class PredictiveResult:
 
     Attributes:
         probs: (S, B, 16) P(collided by step t) per sample.
-        ttc: (S, B) time to collision per sample, seconds (:func:`ppl_ood.risk.time_to_collision`).
+        ttc: (S, B) time to collision per sample, seconds
+            (:func:`ppl_ood.evaluation.ttc.time_to_collision`).
         ttc_mean: (B,) mean of ``ttc`` over the samples.
         ttc_std: (B,) its standard deviation (population, ``correction=0``).
         mean_probs: (B, 16) posterior-predictive P(collided by step t).
         config: Encoder, number of samples, TTC method, seed, family and decode mode.
-        mcmc: The :class:`~ppl_ood.inference.mcmc.MCMCResult` when ``encoder="mcmc"``.
+        diagnostics: Per-image (B,) diagnostics of the encoder posterior (``r_hat``, ``ess``,
+            ``divergences`` for ``mcmc``; empty for the amortized encoder).
+        mcmc: The encoder's own record (the :class:`~ppl_ood.inference.mcmc.MCMCResult` for
+            ``mcmc``), or ``None``.
     """
 
     probs: Tensor
@@ -121,6 +111,7 @@ class PredictiveResult:
     ttc_std: Tensor
     mean_probs: Tensor
     config: dict = field(default_factory=dict)
+    diagnostics: dict = field(default_factory=dict)
     mcmc: Any = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -131,7 +122,7 @@ class PredictiveResult:
             "ttc_std": self.ttc_std.tolist(),
             "mean_probs": self.mean_probs.tolist(),
         }
-        if self.mcmc is not None:
+        if self.mcmc is not None and hasattr(self.mcmc, "to_dict"):
             out["mcmc"] = self.mcmc.to_dict()
         return out
 
@@ -152,10 +143,10 @@ def posterior_predictive(
     fam: Any,
     images: Tensor,
     actions: Tensor,
-    encoder: EncoderPosterior | str = EncoderPosterior.AMORTIZED,
+    encoder: EncoderPosterior | str = "amortized",
     num_samples: int = 100,
     ttc: TTCMethod | str = TTCMethod.EXPECTED,
-    mcmc_kwargs: dict | None = None,
+    encoder_options: dict | None = None,
     seed: int | None = None,
     decode: DecodeMode | str = DecodeMode.SAMPLE,
     chunk: int = 2048,
@@ -166,15 +157,16 @@ def posterior_predictive(
     Each of the S samples pairs one z (hence one decoded x) with one weight draw w.
 
     Args:
-        vae: The VAE, or ``None`` (then ``encoder`` must be ``"none"``).
+        vae: The VAE, or ``None`` (then the encoder must not need one, e.g. ``"none"``).
         fam: A trained predictor family.
         images: (B, 3, 36, 64) float test images x* in [0, 1] (see :func:`images_from_uint8`).
         actions: (B, 16) steering sequences in [-1, 1].
-        encoder: :class:`EncoderPosterior`.
+        encoder: A registered encoder-posterior name (``amortized``, ``mcmc``, ``none`` or a
+            plugin's) or an :class:`~ppl_ood.inference.encoders.EncoderPosterior` instance.
         num_samples: S (the paper: 100).
-        ttc: :class:`~ppl_ood.risk.TTCMethod`.
-        mcmc_kwargs: Options of :func:`~ppl_ood.inference.mcmc.mcmc_encoder_posterior`
-            (``num_samples`` is set to S).
+        ttc: :class:`~ppl_ood.evaluation.ttc.TTCMethod`.
+        encoder_options: Options of the encoder given by name (for ``mcmc`` those of
+            :func:`~ppl_ood.inference.mcmc.mcmc_encoder_posterior` except ``num_samples``).
         seed: Seeds Pyro/torch for this call (``None``: use the current global state).
         decode: :class:`~ppl_ood.models.joint.DecodeMode` of the predictor's input.
         chunk: Most decoded images (S x B_chunk) held at once; images are processed in chunks.
@@ -189,27 +181,23 @@ def posterior_predictive(
     Raises:
         ValueError: On bad images/actions, an unknown encoder, or a VAE/encoder mismatch.
     """
-    encoder = choose(EncoderPosterior, encoder, "encoder")
+    enc = get_encoder(encoder, "encoder", **(encoder_options or {}))
     ttc = choose(TTCMethod, ttc, "ttc")
+    decode = choose(DecodeMode, decode, "decode")
     validate_batch(images, actions)
     validate_num_samples(num_samples)
-    if vae is None and encoder is not EncoderPosterior.NONE:
-        raise ValueError(f"vae: encoder={encoder.value!r} needs a VAE; pass one or use 'none'")
-    if encoder is EncoderPosterior.NONE:
+    if vae is None and enc.needs_vae:
+        raise ValueError(f"vae: encoder={enc.name!r} needs a VAE; pass one or use 'none'")
+    if not enc.needs_vae:
         vae = None
     if seed is not None:
         pyro.set_rng_seed(seed)
-    mcmc_res = None
-    z_samples = None
-    if encoder is EncoderPosterior.MCMC:
-        from ppl_ood.inference.mcmc import mcmc_encoder_posterior
-
-        opts = dict(mcmc_kwargs or {})
-        if "num_samples" in opts:
-            raise ValueError("mcmc_kwargs: do not set num_samples; it is the predictive's S")
-        opts.setdefault("seed", seed)
-        mcmc_res = mcmc_encoder_posterior(vae, images, num_samples=num_samples, **opts)
-        z_samples = mcmc_res.samples.transpose(0, 1)  # (S, B, D)
+    drawn = enc.draw(vae, images, num_samples, seed)
+    if drawn.z is not None and tuple(drawn.z.shape[:2]) != (num_samples, images.shape[0]):
+        raise ValueError(
+            f"encoder {enc.name!r}: draw() returned z of shape {tuple(drawn.z.shape)}; expected "
+            f"(S={num_samples}, B={images.shape[0]}, D)"
+        )
 
     if weight_draws is None:
         with torch.no_grad():
@@ -228,17 +216,17 @@ def posterior_predictive(
         for start in range(0, images.shape[0], max(1, step)):
             sl = slice(start, start + step)
             args = (vae, fam, images[sl], actions[sl], num_samples, None, decode)
-            if encoder is EncoderPosterior.AMORTIZED:  # z from the guide q(z | x*)
+            if drawn.use_guide:  # z from the guide q(z | x*)
                 pred = SinglePassPredictive(
                     joint_model,
                     guide=lambda *a: amortized_guide(*a, weight_draws=weight_draws),
                     num_samples=1,
                     return_sites=("probs",),
                 )
-            else:  # z from MCMC samples (or no z at all)
+            else:  # z from the encoder's samples (or no z at all)
                 post = {WEIGHT_SITE: weight_draws.unsqueeze(1)[None]}  # (1, S, 1, P)
-                if z_samples is not None:
-                    post["z"] = z_samples[:, sl][None]  # (1, S, B_chunk, D)
+                if drawn.z is not None:
+                    post["z"] = drawn.z[:, sl][None]  # (1, S, B_chunk, D)
                 pred = SinglePassPredictive(
                     joint_model, posterior_samples=post, num_samples=1, return_sites=("probs",)
                 )
@@ -247,10 +235,11 @@ def posterior_predictive(
     gen = torch.Generator().manual_seed(seed) if seed is not None else None
     t = time_to_collision(probs, ttc, generator=gen)  # (S, B)
     config = {
-        "encoder": encoder.value,
+        "encoder": enc.name,
+        "encoder_options": enc.options(),
         "num_samples": num_samples,
         "ttc": ttc.value,
-        "decode": DecodeMode(decode).value,
+        "decode": decode.value,
         "seed": seed,
         "family": getattr(fam, "family_name", type(fam).__name__),
     }
@@ -261,5 +250,6 @@ def posterior_predictive(
         ttc_std=t.std(0, correction=0),
         mean_probs=probs.mean(0),
         config=config,
-        mcmc=mcmc_res,
+        diagnostics=drawn.diagnostics,
+        mcmc=drawn.record,
     )

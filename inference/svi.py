@@ -31,12 +31,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import Tensor
+
 from ppl_ood.inference.ensemble import train_ensemble
 from ppl_ood.inference.fit import RESUME_DIR, epoch_seed, fit_svi, rows, validation_seed
+from ppl_ood.inference.fit_family import family_val_fn, fit_family, predictive_nll
 from ppl_ood.inference.optim import FusedAdam
 from ppl_ood.inference.records import TrainConfig, TrainRecord
 from ppl_ood.models.elbo import MeanField_ELBO
-from torch import Tensor
 
 __all__ = [
     "RESUME_DIR",
@@ -140,90 +142,13 @@ def train_vae(
         nll = vae.nll(x_val, num_samples=cfg.nll_samples)  # (N_val,)
     record.val_nll = float(nll.mean())
     if out_dir is not None:
-        from ppl_ood.checkpoint import save_vae
+        from ppl_ood.models.io import save_vae
 
         save_vae(out_dir, vae, record, provenance, train_config=cfg)
     return record
 
 
 # --------------------------------------------------------------------------- families
-def predictive_nll(
-    fam, images: Tensor, actions: Tensor, collided: Tensor, num_samples: int, batch_size: int = 512
-) -> float:
-    r"""Posterior-predictive negative log-likelihood of the labels, nats per motion.
-
-    .. math:: -\frac1M \sum_{i=1}^M \sum_{t=1}^{16} \log \operatorname{Bernoulli}
-        \big(y_{i,t};\ \bar p_{i,t}\big), \qquad
-        \bar p_{i,t} = \frac1S \sum_{s=1}^S \sigma\big(f_{w_s}(x_i, A_i)_t\big),
-
-    with ``S = num_samples`` posterior samples :math:`w_s` and :math:`\bar p` clamped to
-    ``[1e-6, 1 - 1e-6]``.
-
-    Args:
-        fam: A fitted family (``predict_probs``).
-        images: ``(M, 3, 36, 64)`` float in ``[0, 1]`` (or uint8, divided by 255).
-        actions: ``(M, 16)`` in ``[-1, 1]``.
-        collided: ``(M, 16)`` 0/1 labels.
-        num_samples: ``S``.
-        batch_size: Motions per pass.
-    """
-    total = 0.0
-    for xb, ab, yb in zip(
-        images.split(batch_size), actions.split(batch_size), collided.split(batch_size)
-    ):
-        if xb.dtype == torch.uint8:
-            xb = xb.float() / 255.0
-        p = fam.predict_probs(xb, ab, num_samples=num_samples).mean(0)  # (B, 16)
-        p = p.clamp(1e-6, 1 - 1e-6)
-        total += float(-(yb * p.log() + (1 - yb) * (1 - p).log()).sum())
-    return total / max(1, images.shape[0])
-
-
-def family_val_fn(fam, val_arrays, cfg: TrainConfig) -> Callable[[], float]:
-    """The validation loss of a family: :func:`predictive_nll` (one sample if deterministic)."""
-    s = cfg.val_samples if fam.stochastic else 1
-
-    def val() -> float:
-        return predictive_nll(fam, *val_arrays, num_samples=s, batch_size=cfg.val_batch_size)
-
-    return val
-
-
-def fit_family(
-    fam, train_arrays, val_arrays, cfg, out_dir=None, resume=False, index=None, desc=None
-) -> TrainRecord:
-    """Fit one (non-ensemble) family by :func:`fit_svi` with its own model, guide and ELBO.
-
-    Args:
-        fam: The family.
-        train_arrays: ``(images (N, 3, 36, 64), actions (N, 16), collided (N, 16))``.
-        val_arrays: The same for validation.
-        cfg: Settings.
-        out_dir: Resume checkpoints go to ``out_dir/resume`` (``None``: none).
-        resume: Continue an interrupted run.
-        index: ``(N',)`` training rows (a bootstrap resample), else all.
-        desc: Progress-bar label.
-    """
-    fam.train()
-    record = fit_svi(
-        fam,
-        fam.model,
-        fam.guide,
-        fam.elbo(cfg.num_particles),
-        train_arrays,
-        family_val_fn(fam, val_arrays, cfg),
-        cfg,
-        kind=f"family:{fam.family_name}",
-        out_dir=out_dir,
-        resume=resume,
-        index=index,
-        desc=desc or f"train {fam.family_name}",
-    )
-    record.num_val = int(val_arrays[0].shape[0])
-    fam.eval()
-    return record
-
-
 def train_family(
     fam,
     train: Any,
@@ -262,7 +187,7 @@ def train_family(
     else:
         record = fit_family(fam, train_arrays, val_arrays, cfg, out_dir, resume)
     if out_dir is not None:
-        from ppl_ood.checkpoint import save_family
+        from ppl_ood.models.io import save_family
 
         save_family(out_dir, fam, record, provenance, train_config=cfg)
     return record

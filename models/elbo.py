@@ -11,7 +11,6 @@ sites without a closed-form KL are evaluated. The loss and gradients are identic
 
 from __future__ import annotations
 
-from ppl_ood.models.families.distributions import DiagNormalPrior
 from pyro import poutine
 from pyro.distributions.score_parts import ScoreParts
 from pyro.infer import TraceMeanField_ELBO
@@ -19,6 +18,8 @@ from pyro.infer.util import is_validation_enabled
 from pyro.poutine.util import prune_subsample_sites
 from torch.distributions import Independent
 from torch.distributions.kl import _dispatch_kl
+
+from ppl_ood.models.families.distributions import DiagNormalPrior
 
 
 def has_analytic_kl(q, p) -> bool:

@@ -50,8 +50,9 @@ from typing import Any
 import pyro
 import pyro.distributions as dist
 import torch
-from ppl_ood.models.families.base import OBS_SITE, WEIGHT_SITE
 from torch import Tensor
+
+from ppl_ood.models.families.base import OBS_SITE, WEIGHT_SITE
 
 SAMPLES_PLATE, IMAGES_PLATE = "samples", "images"
 SITES = ("z", "x_star", "x", WEIGHT_SITE, "probs", OBS_SITE)

@@ -1,10 +1,11 @@
 r"""Pixel likelihoods :math:`p_\theta(x \mid z)` of the VAE decoder, chosen by name.
 
-:class:`Likelihood` names the distribution of one pixel given the decoder's output; its default,
-:class:`DiscretizedLogistic`, is a probability mass function over the 256 levels of an 8-bit
-image (PixelCNN++, Salimans et al. 2017), so :math:`-\log p_\theta(x \mid z)` and the VAE's NLL
-are in nats per stored image. :class:`PixelScale` says where the scale comes from (learned per
-colour channel, or predicted per pixel by the decoder).
+A :class:`PixelLikelihood` (registered by name with :func:`~ppl_ood.registry.register_likelihood`)
+turns the decoder's raw output into the distribution of every pixel; its default,
+``discretized_logistic`` (:class:`DiscretizedLogistic`), is a probability mass function over the 256
+levels of an 8-bit image (PixelCNN++, Salimans et al. 2017), so :math:`-\log p_\theta(x \mid z)` and
+the VAE's NLL are in nats per stored image. :class:`PixelScale` says where the scale comes from
+(learned per colour channel, or predicted per pixel by the decoder).
 
 For a pixel value :math:`x = k / 255` and a logistic with location :math:`\mu` and scale
 :math:`s` (:math:`\sigma` the logistic sigmoid, :math:`\delta = 1/510` half a bin):
@@ -26,32 +27,13 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.distributions import constraints
 
+from ppl_ood.registry import LIKELIHOODS, register_likelihood
+
 LEVELS = 256  # 8-bit images
 _HALF_BIN = 0.5 / (LEVELS - 1)  # images are k / 255, k = 0..255
 MIN_LOG_SCALE = -8.0
 """Floor of a per-pixel log-scale (``PixelScale.PIXEL``): at ``exp(-8)`` a centred bin holds
 99 % of the logistic's mass, so the floor costs at most 0.006 nats per pixel."""
-
-
-class Likelihood(str, Enum):
-    r"""The pixel likelihood :math:`p_\theta(x \mid z)` of the VAE decoder."""
-
-    DISCRETIZED_LOGISTIC = "discretized_logistic"
-    """Default. Each pixel is one of the 256 levels ``k/255``; the probability of a level is the
-    mass of a logistic (location from the decoder, scale per :class:`PixelScale`) on the bin
-    ``[k/255 - 1/510, k/255 + 1/510]``, the two edge bins open to -inf / +inf (PixelCNN++,
-    Salimans et al. 2017). ``-log p(x)`` is in nats per *8-bit image* (a probability, not a
-    density)."""
-
-    GAUSSIAN = "gaussian"
-    """Independent Normal per pixel on the image as a point in ``[0, 1]^D`` (location from the
-    decoder, scale per :class:`PixelScale`). A *density*: ``-log p(x)`` is in nats relative to
-    Lebesgue measure on ``[0, 1]^D`` (add ``D log 255`` for an approximate per-8-bit-image
-    figure). Samples are clamped to ``[0, 1]``."""
-
-    CONTINUOUS_BERNOULLI = "continuous_bernoulli"
-    """The continuous Bernoulli of Loaiza-Ganem & Cunningham (2019): a proper density on
-    ``[0, 1]`` per pixel with no scale parameter; ``-log p(x)`` is a density in nats."""
 
 
 class PixelScale(str, Enum):
@@ -127,3 +109,93 @@ class DiscretizedLogistic(dist.TorchDistribution):
         """
         s = torch.exp(self.log_scale)
         return s * (F.softplus(self.loc / s) - F.softplus((self.loc - 1.0) / s))
+
+
+# ----------------------------------------------------------------------------- the registry
+class PixelLikelihood:
+    r"""A pixel likelihood :math:`p_\theta(x \mid z)`: decoder output -> per-pixel distribution.
+
+    Subclasses implement :meth:`build`; they are registered with
+    ``@register_likelihood("name")`` and chosen with ``VAE(likelihood="name")``, ``ppl-ood train
+    vae --likelihood name`` or an experiment's ``[vae] likelihood = "name"``.
+
+    Class attributes:
+        name: The registered name.
+        has_scale: Whether it takes a log-scale (then the VAE learns one per channel, or per
+            pixel with ``pixel_scale = "pixel"``); ``False``: the decoder output alone.
+        is_mass: Whether ``log_prob`` is a probability mass of the 8-bit image (``True``) or a
+            density on ``[0, 1]^D`` (``False``); the NLL's unit depends on it.
+    """
+
+    name: str = ""
+    has_scale: bool = True
+    is_mass: bool = False
+
+    @staticmethod
+    def build(raw: Tensor, log_scale: Tensor | None) -> dist.TorchDistribution:
+        """The per-pixel distribution (batch shape that of ``raw``, no event dims).
+
+        Args:
+            raw: (..., 3, 36, 64) raw decoder output (logits).
+            log_scale: (..., 3, 36, 64) log-scales, or ``None`` when ``has_scale`` is False.
+        """
+        raise NotImplementedError
+
+
+LIKELIHOODS.bind(PixelLikelihood)
+
+
+@register_likelihood("discretized_logistic")
+class DiscretizedLogisticLikelihood(PixelLikelihood):
+    """Default: the discretized logistic, a probability mass over the 256 levels.
+
+    Each pixel is one of the 256 levels ``k/255``; the probability of a level is the mass of a
+    logistic (location sigmoid(decoder), scale per :class:`PixelScale`) on the bin ``[k/255 - 1/510,
+    k/255 + 1/510]``, the two edge bins open to -inf / +inf (PixelCNN++, Salimans et al. 2017).
+    ``-log p(x)`` is in nats per *8-bit image* (a probability, not a density).
+    """
+
+    is_mass = True
+
+    @staticmethod
+    def build(raw, log_scale):  # noqa: D102
+        return DiscretizedLogistic(torch.sigmoid(raw), log_scale)
+
+
+@register_likelihood("gaussian")
+class GaussianLikelihood(PixelLikelihood):
+    """Independent Normal per pixel (a density on ``[0, 1]^D``).
+
+    The image is a point in ``[0, 1]^D`` (location sigmoid(decoder), scale per :class:`PixelScale`).
+    A *density*: ``-log p(x)`` is in nats relative to Lebesgue measure on ``[0, 1]^D`` (add ``D log
+    255`` for an approximate per-8-bit-image figure). Samples are clamped to ``[0, 1]``.
+    """
+
+    @staticmethod
+    def build(raw, log_scale):  # noqa: D102
+        return dist.Normal(torch.sigmoid(raw), torch.exp(log_scale))
+
+
+@register_likelihood("continuous_bernoulli")
+class ContinuousBernoulliLikelihood(PixelLikelihood):
+    """The continuous Bernoulli of Loaiza-Ganem & Cunningham (2019), no scale parameter.
+
+    A proper density on ``[0, 1]`` per pixel; ``-log p(x)`` is a density in nats.
+    """
+
+    has_scale = False
+
+    @staticmethod
+    def build(raw, log_scale):  # noqa: D102
+        return dist.ContinuousBernoulli(logits=raw)
+
+
+def get_likelihood(name: str | type[PixelLikelihood], arg: str = "likelihood"):
+    """The :class:`PixelLikelihood` class registered as ``name`` (a class passes through).
+
+    Raises:
+        UnknownNameError: For an unregistered name (the message lists the registered ones).
+    """
+    if isinstance(name, type) and issubclass(name, PixelLikelihood):
+        return name
+    return LIKELIHOODS.get(name, arg)

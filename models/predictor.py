@@ -24,8 +24,9 @@ from collections import OrderedDict
 
 import torch
 import torch.nn.functional as F
-from ppl_ood.models.validate import HORIZON, IMAGE_CHW
 from torch import Tensor, nn
+
+from ppl_ood.models.validate import HORIZON, IMAGE_CHW
 
 # Layers whose *input* may be dropped by concrete dropout (name -> input width attribute).
 DROPOUT_LAYERS: tuple[str, ...] = ("fc", "init", "head1", "head2")

@@ -20,10 +20,10 @@ mirror image, a linear map to 128x5x8 and three 5x5 stride-2 transposed convs ba
 (6 channels with per-pixel scales); ``output_padding`` = (0, 1), (1, 1), (1, 1) restores the
 odd sizes exactly.
 
-Pixel likelihoods (:class:`Likelihood`); the default, ``discretized_logistic``, is a probability
-mass function over the 256 levels of an 8-bit image, so ``-log p(x)`` is a real negative
-log-likelihood of the stored image in nats (:meth:`VAE.nll`, importance-sampled). Its scale is
-learned per colour channel or predicted per pixel (:class:`PixelScale`).
+Pixel likelihoods (a registered :class:`PixelLikelihood`); the default, ``discretized_logistic``, is
+a probability mass function over the 256 levels of an 8-bit image, so ``-log p(x)`` is a real
+negative log-likelihood of the stored image in nats (:meth:`VAE.nll`, importance-sampled). Its scale
+is learned per colour channel or predicted per pixel (:class:`PixelScale`).
 """
 
 from __future__ import annotations
@@ -32,27 +32,29 @@ import math
 
 import pyro
 import pyro.distributions as dist
+import pyro.poutine as poutine
 import torch
 import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ppl_ood.config import choose
 from ppl_ood.models.pixel_likelihood import (
     LEVELS,
     MIN_LOG_SCALE,
     DiscretizedLogistic,
-    Likelihood,
+    PixelLikelihood,
     PixelScale,
+    get_likelihood,
 )
 from ppl_ood.models.pyro_params import bind_module, bind_param, data_plate
 from ppl_ood.models.validate import IMAGE_CHW, validate_images, validate_num_samples
-from torch import Tensor, nn
-
-from ppl_ood.config import choose
 
 __all__ = [
     "LEVELS",
     "MIN_LOG_SCALE",
     "VAE",
     "DiscretizedLogistic",
-    "Likelihood",
+    "PixelLikelihood",
     "PixelScale",
     "importance_log_weights",
     "importance_nll",
@@ -98,17 +100,21 @@ class _Decoder(nn.Module):
 
 
 class VAE(nn.Module):
-    """Convolutional VAE with a Pyro model and amortized guide.
+    r"""Convolutional VAE with a Pyro model and amortized guide.
 
     Args:
         latent_dim: Number of latents (32 in the paper).
-        likelihood: The pixel likelihood (:class:`Likelihood` or its name).
+        likelihood: The registered name of the pixel likelihood (:class:`PixelLikelihood`).
         channels: Filters of the three encoder convs (the decoder mirrors them).
         init_log_scale: Initial per-channel log-scale of the logistic / Gaussian likelihood.
         pyro_name: Prefix of this module's parameters in Pyro's param store.
         pixel_scale: :class:`PixelScale` (or its name): one learned scale per colour channel
             (default) or a scale per pixel predicted by the decoder. Ignored by
             ``continuous_bernoulli``, which has no scale.
+        kl_weight: Weight :math:`\beta` of the KL term in the training ELBO (a beta-VAE,
+            Higgins et al. 2017): the site ``z`` is scaled by it in :meth:`model` and
+            :meth:`guide`. 1 (default) is the plain ELBO; the NLL (:meth:`nll`) always uses the
+            unweighted model.
 
     Raises:
         UnknownNameError: For an unknown ``likelihood`` or ``pixel_scale`` (lists the names).
@@ -118,11 +124,12 @@ class VAE(nn.Module):
     def __init__(
         self,
         latent_dim: int = 32,
-        likelihood: Likelihood | str = Likelihood.DISCRETIZED_LOGISTIC,
+        likelihood: str = "discretized_logistic",
         channels: tuple[int, int, int] = (32, 64, 128),
         init_log_scale: float = -3.0,
         pyro_name: str = "vae",
         pixel_scale: PixelScale | str = PixelScale.CHANNEL,
+        kl_weight: float = 1.0,
     ) -> None:
         super().__init__()
         if isinstance(latent_dim, bool) or not isinstance(latent_dim, int) or latent_dim < 1:
@@ -130,12 +137,16 @@ class VAE(nn.Module):
         if len(channels) != 3 or any(int(c) < 1 for c in channels):
             raise ValueError(f"channels: expected three positive filter counts, got {channels!r}")
         self.latent_dim = int(latent_dim)
-        self.likelihood_name = choose(Likelihood, likelihood, "likelihood")
+        self.pixel_likelihood = get_likelihood(likelihood, "likelihood")
+        self.likelihood_name = self.pixel_likelihood.name
         self.pixel_scale = choose(PixelScale, pixel_scale, "pixel_scale")
+        if isinstance(kl_weight, bool) or not isinstance(kl_weight, int | float) or kl_weight <= 0:
+            raise ValueError(f"kl_weight: must be a number > 0, got {kl_weight!r}")
+        self.kl_weight = float(kl_weight)
         self.channels = tuple(int(c) for c in channels)
         self.init_log_scale = float(init_log_scale)
         self.pyro_name = str(pyro_name)
-        has_scale = self.likelihood_name is not Likelihood.CONTINUOUS_BERNOULLI
+        has_scale = self.pixel_likelihood.has_scale
         self._per_pixel = has_scale and self.pixel_scale is PixelScale.PIXEL
         c = IMAGE_CHW[0]
         self.encoder = _Encoder(self.latent_dim, self.channels, self.channels[2] * 5 * 8)
@@ -150,11 +161,12 @@ class VAE(nn.Module):
         """JSON-able constructor arguments."""
         return {
             "latent_dim": self.latent_dim,
-            "likelihood": self.likelihood_name.value,
+            "likelihood": self.likelihood_name,
             "channels": list(self.channels),
             "init_log_scale": self.init_log_scale,
             "pyro_name": self.pyro_name,
             "pixel_scale": self.pixel_scale.value,
+            "kl_weight": self.kl_weight,
         }
 
     @classmethod
@@ -210,13 +222,7 @@ class VAE(nn.Module):
             z: ``(..., latent_dim)``.
         """
         raw, log_scale = self._params(z)  # (..., 3, 36, 64) each
-        if self.likelihood_name is Likelihood.DISCRETIZED_LOGISTIC:
-            base = DiscretizedLogistic(torch.sigmoid(raw), log_scale)
-        elif self.likelihood_name is Likelihood.GAUSSIAN:
-            base = dist.Normal(torch.sigmoid(raw), torch.exp(log_scale))
-        else:
-            base = dist.ContinuousBernoulli(logits=raw)
-        return base.to_event(3)
+        return self.pixel_likelihood.build(raw, log_scale).to_event(3)
 
     def decode_mean(self, z: Tensor) -> Tensor:
         r"""Mean image of :math:`p_\theta(x|z)`, ``(..., 3, 36, 64)`` in ``[0, 1]``."""
@@ -242,7 +248,8 @@ class VAE(nn.Module):
         b = x.shape[0]
         with data_plate(b, num_data):
             zero = x.new_zeros(b, self.latent_dim)
-            z = pyro.sample("z", dist.Normal(zero, 1.0).to_event(1))
+            with poutine.scale(scale=self.kl_weight):
+                z = pyro.sample("z", dist.Normal(zero, 1.0).to_event(1))
             return pyro.sample("x", self.likelihood(z), obs=x)
 
     def guide(self, x: Tensor, num_data: int | None = None) -> Tensor:
@@ -251,7 +258,8 @@ class VAE(nn.Module):
         b = x.shape[0]
         with data_plate(b, num_data):
             loc, scale = self.encode(x)
-            return pyro.sample("z", dist.Normal(loc, scale).to_event(1))
+            with poutine.scale(scale=self.kl_weight):
+                return pyro.sample("z", dist.Normal(loc, scale).to_event(1))
 
     # ----------------------------------------------------------------- NLL
     def log_weights(self, x: Tensor, num_samples: int) -> Tensor:

@@ -14,11 +14,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-IMAGE_CHW: tuple[int, int, int] = (3, 36, 64)
-"""Channels-first image shape ``(C, H, W)`` of one observation (``ppl_ood.sim.car.IMAGE_SHAPE``)."""
-
-HORIZON: int = 16
-"""Steps per action sequence (``ppl_ood.sim.car.HORIZON``)."""
+from ppl_ood.task import HORIZON, IMAGE_CHW  # noqa: F401 (re-exported for the models)
 
 
 def _require_tensor(x: object, arg: str) -> Tensor:

@@ -19,12 +19,11 @@ differ from the manifest, and anything that is not valid JSON/safetensors.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from importlib import metadata as _md
 from pathlib import Path
 from typing import Any
 
+from ppl_ood.atomic import atomic_path, write_text_atomic
 from ppl_ood.config import sha256_file
 
 FORMAT_VERSION = 1
@@ -56,18 +55,6 @@ def provenance(paths: list[str | Path] | None = None, **extra: Any) -> dict:
     return {"files": files, **extra}
 
 
-def _atomic_write_bytes(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_checkpoint(out_dir: str | Path, tensors: dict, metadata: dict) -> Path:
     """Write ``tensors`` and ``metadata`` to ``out_dir`` atomically.
 
@@ -89,11 +76,8 @@ def save_checkpoint(out_dir: str | Path, tensors: dict, metadata: dict) -> Path:
         if not isinstance(v, torch.Tensor):
             raise ValueError(f"tensors[{k!r}]: expected a torch.Tensor, got {type(v).__name__}")
         clean[k] = v.detach().to("cpu").contiguous().clone()
-    tensor_path = out / TENSOR_FILE
-    fd, tmp = tempfile.mkstemp(prefix=f".{TENSOR_FILE}.", suffix=".tmp", dir=out)
-    os.close(fd)
-    try:
-        save_file(clean, tmp)
+    with atomic_path(out / TENSOR_FILE) as tmp:
+        save_file(clean, str(tmp))
         digest = sha256_file(tmp)
         meta = {
             **metadata,
@@ -107,12 +91,7 @@ def save_checkpoint(out_dir: str | Path, tensors: dict, metadata: dict) -> Path:
             "versions": package_versions(),
         }
         text = json.dumps(meta, indent=2, sort_keys=True, default=_json_default)
-        os.replace(tmp, tensor_path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    _atomic_write_bytes(out / META_FILE, lambda p: Path(p).write_text(text))
+    write_text_atomic(out / META_FILE, text)
     return out
 
 
@@ -208,92 +187,3 @@ def load_checkpoint(path_dir: str | Path) -> tuple[dict, dict]:
                 f"{want.get('dtype')}{want.get('shape')}"
             )
     return tensors, meta
-
-
-# --------------------------------------------------------------------------- models
-def _record_dict(record: Any) -> dict | None:
-    if record is None:
-        return None
-    return record.to_dict() if hasattr(record, "to_dict") else dict(record)
-
-
-def _load_kind(out_dir: str | Path, kind: str, noun: str) -> tuple[dict, dict]:
-    """Load a checkpoint and refuse it unless its metadata says it is of ``kind``."""
-    tensors, meta = load_checkpoint(out_dir)
-    if meta.get("kind") != kind:
-        raise CheckpointError(
-            f"checkpoint: {out_dir} holds a {meta.get('kind')!r}, not {noun}; "
-            f"pass the folder of {noun}"
-        )
-    return tensors, meta
-
-
-def save_vae(
-    out_dir: str | Path,
-    vae: Any,
-    train_record: Any = None,
-    provenance: dict | None = None,
-    train_config: Any = None,
-) -> Path:
-    """Save a :class:`~ppl_ood.models.vae.VAE` (weights + config + record + provenance)."""
-    tensors = {k: v for k, v in vae.state_dict().items()}
-    meta = {
-        "kind": "vae",
-        "config": vae.config(),
-        "train_config": _record_dict(train_config),
-        "record": _record_dict(train_record),
-        "provenance": provenance,
-    }
-    return save_checkpoint(out_dir, tensors, meta)
-
-
-def load_vae(out_dir: str | Path) -> Any:
-    """Load a VAE saved by :func:`save_vae` (in eval mode)."""
-    from ppl_ood.models.vae import VAE
-
-    tensors, meta = _load_kind(out_dir, "vae", "a VAE")
-    try:
-        vae = VAE.from_config(meta["config"])
-        vae.load_state_dict(tensors, strict=True)
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise CheckpointError(
-            f"checkpoint: {out_dir} does not hold a VAE this ppl-ood can build: its config or "
-            f"tensors do not fit ({str(e).splitlines()[0]}); re-train or check the folder"
-        ) from None
-    return vae.eval()
-
-
-def save_family(
-    out_dir: str | Path,
-    fam: Any,
-    train_record: Any = None,
-    provenance: dict | None = None,
-    train_config: Any = None,
-) -> Path:
-    """Save a predictor family (its ``state()`` + record + provenance)."""
-    tensors, fam_meta = fam.state()
-    meta = {
-        "kind": "family",
-        "family": fam.family_name,
-        "family_meta": fam_meta,
-        "config": fam.config(),
-        "train_config": _record_dict(train_config),
-        "record": _record_dict(train_record),
-        "provenance": provenance,
-    }
-    return save_checkpoint(out_dir, tensors, meta)
-
-
-def load_family(out_dir: str | Path) -> Any:
-    """Load a family saved by :func:`save_family`."""
-    from ppl_ood.models.families import family_class
-
-    tensors, meta = _load_kind(out_dir, "family", "a predictor family")
-    cls = family_class(meta.get("family"))  # an unknown name lists the registered ones
-    try:
-        return cls.from_state(tensors, meta["family_meta"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(
-            f"checkpoint: {out_dir} does not hold a {cls.family_name!r} family this ppl-ood can "
-            f"build: its config or tensors do not fit ({e}); re-train or check the folder"
-        ) from None

@@ -30,11 +30,13 @@ import os
 import time
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from _bench_common import on_one_thread  # sibling module: scripts/ is on sys.path
-from ppl_ood.inference.predictive import posterior_predictive
 
-from ppl_ood.risk import intervene, time_to_collision
+from ppl_ood.evaluation.rules import get_rule
+from ppl_ood.evaluation.ttc import time_to_collision
+from ppl_ood.inference.predictive import posterior_predictive
 
 BETAS = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0)
 
@@ -78,7 +80,7 @@ def _models(tiny: bool) -> tuple[object, dict[str, object], str]:
     vae_dir = os.environ.get("PPL_OOD_BENCH_VAE")
     fam_dirs = os.environ.get("PPL_OOD_BENCH_PREDICTOR", "")
     if vae_dir and fam_dirs and not tiny:
-        from ppl_ood.checkpoint import load_family, load_vae
+        from ppl_ood.models.io import load_family, load_vae
 
         fams = [load_family(d) for d in fam_dirs.split(os.pathsep)]
         return load_vae(vae_dir), {f.family_name: f for f in fams}, "trained checkpoints"
@@ -152,19 +154,20 @@ def _decision_changes(vae, fam, images, actions, num_samples) -> dict:
     """How often intervene(mean, std, beta) flips: bf16 vs fp32, and fp32 seed 0 vs seed 1."""
     draws = fam.sample_weight_draws(num_samples)
 
-    def masks(seed: int, bf16: bool) -> torch.Tensor:
+    def masks(seed: int, bf16: bool) -> np.ndarray:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             res = posterior_predictive(
                 vae, fam, images, actions, num_samples=num_samples, seed=seed, weight_draws=draws
             )
-        return intervene(res.ttc_mean.float(), res.ttc_std.float(), torch.tensor(BETAS))
+        mean, std = res.ttc_mean.float().numpy(), res.ttc_std.float().numpy()
+        return get_rule("uncertainty").intervene(np.asarray(BETAS), ttc_mean=mean, ttc_std=std)
 
     m32, m32b, m16 = masks(0, False), masks(1, False), masks(0, True)  # each (K, N)
     return {
-        "decisions_compared": int(m32.numel()),
-        "change_rate_bf16_vs_fp32_same_seed": float((m32 != m16).float().mean()),
-        "change_rate_fp32_seed0_vs_seed1": float((m32 != m32b).float().mean()),
-        "intervention_rate_fp32": float(m32.float().mean()),
+        "decisions_compared": int(m32.size),
+        "change_rate_bf16_vs_fp32_same_seed": float((m32 != m16).mean()),
+        "change_rate_fp32_seed0_vs_seed1": float((m32 != m32b).mean()),
+        "intervention_rate_fp32": float(m32.mean()),
     }
 
 

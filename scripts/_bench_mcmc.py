@@ -31,6 +31,7 @@ import os
 
 import torch
 from _bench_common import on_one_thread  # sibling module: scripts/ is on sys.path
+
 from ppl_ood.inference.mcmc import mcmc_encoder_posterior
 
 
@@ -40,7 +41,7 @@ def _setup(tiny: bool, num_images: int):
     vae_dir = os.environ.get("PPL_OOD_BENCH_VAE")
     data = os.environ.get("PPL_OOD_BENCH_DATA")
     if vae_dir and not tiny:
-        from ppl_ood.checkpoint import load_vae
+        from ppl_ood.models.io import load_vae
 
         vae, source = load_vae(vae_dir), "trained checkpoint"
     else:

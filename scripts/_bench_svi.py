@@ -23,6 +23,7 @@ import time
 import pyro
 import torch
 import torch.nn.functional as F
+
 from ppl_ood.inference.optim import FusedAdam
 from ppl_ood.models.families import FAMILIES, get_family
 from ppl_ood.models.predictor import CollisionPredictor
@@ -177,14 +178,14 @@ def run(tiny: bool = False) -> dict:
         }
         for name in FAMILIES:
             pyro.clear_param_store()
-            opts = {"num_members": 2} if name.value == "bootstrap" else {}
+            opts = {"num_members": 2} if name == "bootstrap" else {}
             fam = get_family(name, **opts)
             fns = {
                 "pyro": _pyro_step_fn(fam, images, actions, collided, 1e-3),
                 "torch": _plain_step_fn(fam, images, actions, collided, 1e-3),
             }
             t = _median_times(fns, warmup, repeats)
-            out["families"][name.value] = {
+            out["families"][name] = {
                 "pyro_s": t["pyro"],
                 "torch_s": t["torch"],
                 "ratio": t["pyro"] / t["torch"],

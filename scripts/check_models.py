@@ -63,10 +63,10 @@ def check(args: dict) -> dict:
     """Measure the figures described in the module docstring; return them as a dict."""
     import pyro
     import torch
-    from ppl_ood.inference.svi import predictive_nll
 
-    from ppl_ood.checkpoint import load_family, load_vae
     from ppl_ood.data.loader import load_motions
+    from ppl_ood.inference.svi import predictive_nll
+    from ppl_ood.models.io import load_family, load_vae
 
     torch.set_num_threads(1)
     train, val = load_motions(args["train"]).split(val_fraction=0.1, seed=0)  # the CLI's split

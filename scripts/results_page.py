@@ -138,14 +138,14 @@ def _tiny(work: Path) -> Path:
 
     tiny = {
         "motions": 40,
-        "vae_epochs": 1,
         "predictor_epochs": 1,
         "samples": 3,
-        "members": 2,
         "test_motions": 16,
         "train_eval_motions": 8,
         "nll_samples": 2,
-        "mcmc_motions": 0,
+        "encoders": ["none", "amortized"],
+        "vae": {"epochs": 1},
+        "families": {"bootstrap": {"num_members": 2}},
         "recon_images": 1,
         "latent_images": 3,
         "latent_samples": 2,

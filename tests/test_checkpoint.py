@@ -8,8 +8,6 @@ import pickle
 
 import pytest
 import torch
-from ppl_ood.models.families import FAMILIES, get_family
-from ppl_ood.models.vae import VAE, Likelihood, PixelScale
 
 from ppl_ood.checkpoint import (
     FORMAT_VERSION,
@@ -17,20 +15,20 @@ from ppl_ood.checkpoint import (
     TENSOR_FILE,
     CheckpointError,
     load_checkpoint,
-    load_family,
-    load_vae,
     provenance,
     save_checkpoint,
-    save_family,
-    save_vae,
 )
+from ppl_ood.models.families import FAMILIES, get_family
+from ppl_ood.models.io import load_family, load_vae, save_family, save_vae
+from ppl_ood.models.vae import VAE, PixelScale
+from ppl_ood.registry import LIKELIHOODS
 
 
 def _batch(b=3):
     return torch.rand(b, 3, 36, 64), torch.rand(b, 16) * 2 - 1
 
 
-@pytest.mark.parametrize("name", [m.value for m in FAMILIES])
+@pytest.mark.parametrize("name", FAMILIES.names())
 def test_family_round_trip_identical_predictions(tmp_path, name):
     fam = get_family(name, **({"num_members": 2} if name == "bootstrap" else {}))
     with torch.no_grad():
@@ -48,7 +46,7 @@ def test_family_round_trip_identical_predictions(tmp_path, name):
 
 
 @pytest.mark.parametrize("pixel_scale", list(PixelScale))
-@pytest.mark.parametrize("likelihood", list(Likelihood))
+@pytest.mark.parametrize("likelihood", LIKELIHOODS.names())
 def test_vae_round_trip(tmp_path, likelihood, pixel_scale):
     vae = VAE(likelihood=likelihood, pixel_scale=pixel_scale, channels=(8, 8, 8))
     save_vae(tmp_path, vae)
@@ -165,5 +163,5 @@ def test_vae_config_without_pixel_scale_means_per_channel():
 
 def test_unknown_family_name_in_checkpoint_lists_valid_names(tmp_path):
     save_checkpoint(tmp_path, {"a": torch.zeros(2)}, {"kind": "family", "family": "gp"})
-    with pytest.raises(ValueError, match=r"family: unknown name 'gp'.*bbb, bootstrap"):
+    with pytest.raises(CheckpointError, match=r"'gp'.*not registered.*bbb, bootstrap.*--plugin"):
         load_family(tmp_path)

@@ -8,7 +8,7 @@ import re
 import pytest
 
 from ppl_ood.cli import main
-from ppl_ood.cli_data import resolve_specs
+from ppl_ood.cli.data import resolve_specs
 from ppl_ood.data.storage import read_motions
 from ppl_ood.sim.report import main as report_main
 from ppl_ood.sim.scenarios import ENV_VAR, describe_scenarios

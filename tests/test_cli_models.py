@@ -63,7 +63,7 @@ def test_bad_numbers(tmp_path, capsys, tiny_h5):
     assert code == 2 and "--epochs: must be a positive integer" in err
     code, err = run(["train", "predictor", "--family", "bbb", "--members", 3, "--data", tiny_h5,
                      "--out", tmp_path], capsys)  # fmt: skip
-    assert code == 2 and "--members: only the bootstrap family" in err
+    assert code == 2 and "--members: family 'bbb' has no num_members option" in err
 
 
 def test_train_and_predict_end_to_end(tmp_path, capsys, tiny_h5):
@@ -78,7 +78,7 @@ def test_train_and_predict_end_to_end(tmp_path, capsys, tiny_h5):
         out = tmp_path / f"pred_{encoder}.json"
         argv = ["predict", "--vae", vae_dir, "--predictor", fam_dir, "--encoder", encoder,
                 "--data", tiny_h5, "--samples", 4, "--limit", 3, "--out", out, "--no-progress",
-                "--mcmc-warmup", 4]  # fmt: skip
+                *(["--mcmc-warmup", 4] if encoder == "mcmc" else [])]  # fmt: skip
         code, err = run(argv, capsys)
         assert code == 0, err
         d = json.loads(out.read_text())
@@ -89,3 +89,5 @@ def test_train_and_predict_end_to_end(tmp_path, capsys, tiny_h5):
         assert len(row["mean_probs"]) == 16
         assert ("mcmc" in d) == (encoder == "mcmc")
     assert (tmp_path / "pred_mcmc.mcmc" / "chunk_000" / "mcmc.nc").exists()
+    code, err = run([*argv[:-2], "--encoder", "none", "--mcmc-warmup", 4], capsys)
+    assert code == 2 and "--mcmc-warmup: only for --encoder mcmc" in err

@@ -1,4 +1,5 @@
-"""Tests of ppl_ood.evaluate and ppl_ood.metrics on synthetic scores with known answers."""
+"""Tests of ppl_ood.evaluation.curves and ppl_ood.evaluation.metrics on synthetic scores with known
+answers."""
 
 from __future__ import annotations
 
@@ -9,21 +10,8 @@ import numpy as np
 import pytest
 
 from ppl_ood.config import UnknownNameError
-from ppl_ood.evaluate import (
-    AUTONOMY_LEVELS,
-    RULES,
-    THRESHOLD_S,
-    Curve,
-    DeterministicNLLRule,
-    RuleName,
-    averted_table,
-    evaluate_at,
-    get_rule,
-    sweep,
-    table_csv,
-    table_markdown,
-)
-from ppl_ood.metrics import (
+from ppl_ood.evaluation.curves import AUTONOMY_LEVELS, THRESHOLD_S, Curve
+from ppl_ood.evaluation.metrics import (
     ECE_BINS,
     aupr,
     auroc,
@@ -34,7 +22,10 @@ from ppl_ood.metrics import (
     expected_calibration_error,
     reliability_bins,
 )
-from ppl_ood.sim.car import CRASH_STEP_2S, HORIZON
+from ppl_ood.evaluation.rules import DeterministicNLLRule, evaluate_at, get_rule, sweep
+from ppl_ood.evaluation.tables import averted_table, table_csv, table_markdown
+from ppl_ood.registry import RULES
+from ppl_ood.task import CRASH_STEP_2S, HORIZON
 
 
 def synthetic(n: int, seed: int, crash_rate: float = 0.3, ties: bool = False):
@@ -49,19 +40,19 @@ def synthetic(n: int, seed: int, crash_rate: float = 0.3, ties: bool = False):
     return y, {"ttc_mean": mu, "ttc_std": sd, "nll": nll}
 
 
-def inputs_for(rule: RuleName, x: dict) -> dict:
-    return {k: x[k] for k in RULES[rule].consumes}
+def inputs_for(rule: str, x: dict) -> dict:
+    return {k: x[k] for k in RULES.get(rule).consumes}
 
 
 # ----------------------------------------------------------------------------- sweep
 @pytest.mark.parametrize("ties", [False, True])
-@pytest.mark.parametrize("name", list(RuleName))
+@pytest.mark.parametrize("name", RULES.names())
 def test_every_curve_spans_autonomy_0_to_1_and_betas_reproduce_it(name, ties):
     y, x = synthetic(300, seed=1, ties=ties)
     curve = sweep(name, y, **inputs_for(name, x))
     k = len(curve.autonomy)
     assert curve.autonomy.shape == curve.averted.shape == (k,)
-    assert curve.betas.shape == (k, len(RULES[name].beta_names))
+    assert curve.betas.shape == (k, len(RULES.get(name).beta_names))
     assert (curve.autonomy[0], curve.averted[0]) == (0.0, 1.0)
     assert (curve.autonomy[-1], curve.averted[-1]) == (1.0, 0.0)
     assert np.all(np.diff(curve.autonomy) > 0)
@@ -71,7 +62,7 @@ def test_every_curve_spans_autonomy_0_to_1_and_betas_reproduce_it(name, ties):
     np.testing.assert_array_equal(again.averted, curve.averted)
 
 
-@pytest.mark.parametrize("name", [RuleName.UNCERTAINTY, RuleName.DETERMINISTIC, RuleName.NLL])
+@pytest.mark.parametrize("name", ["uncertainty", "deterministic", "nll"])
 def test_scalar_sweep_finds_every_distinct_operating_point(name):
     y, x = synthetic(200, seed=2, ties=True)
     curve = sweep(name, y, **inputs_for(name, x))
@@ -104,7 +95,7 @@ def test_uncertainty_rule_with_zero_std_has_only_the_fixed_point_and_the_trivial
 
 
 @pytest.mark.parametrize("ties", [False, True])
-@pytest.mark.parametrize("name", [RuleName.UNCERTAINTY, RuleName.DETERMINISTIC])
+@pytest.mark.parametrize("name", ["uncertainty", "deterministic"])
 def test_perfect_predictor_averts_every_crash_up_to_the_non_crash_fraction(name, ties):
     """With crash rate c: averted = 1 for autonomy <= 1 - c, then linear down to 0 at 1."""
     rng = np.random.default_rng(3)
@@ -221,23 +212,20 @@ def test_thresholds_chosen_on_one_set_transfer_to_another():
         assert np.any((env.autonomy >= a) & (env.averted >= v))
 
 
-# ----------------------------------------------------------------------------- vs risk.py
-def test_rules_agree_with_the_torch_rules_of_ppl_ood_risk():
-    torch = pytest.importorskip("torch")
-    risk = pytest.importorskip("ppl_ood.risk")
-    assert risk.THRESHOLD_S == THRESHOLD_S
+# ----------------------------------------------------------------------------- the formulas
+def test_rules_apply_the_papers_formulas_literally():
     y, x = synthetic(200, seed=7)
     betas = np.array([-3.0, -0.5, 0.0, 0.7, 2.0])
-    t = {k: torch.tensor(v) for k, v in x.items()}
-    bt = torch.tensor(betas)
+    m, sd, nll = x["ttc_mean"][None], x["ttc_std"][None], x["nll"][None]
+    b = betas[:, None]
     pairs = [
-        ("uncertainty", risk.intervene(t["ttc_mean"], t["ttc_std"], bt)),
-        ("deterministic", risk.intervene_deterministic(t["ttc_mean"], bt)),
-        ("nll", risk.intervene_nll(t["nll"], bt)),
+        ("uncertainty", m - b * sd < THRESHOLD_S),
+        ("deterministic", m - b < THRESHOLD_S),
+        ("nll", nll > b),
     ]
     for name, ref in pairs:
-        mine = get_rule(name).intervene(betas, **inputs_for(RuleName(name), x))
-        np.testing.assert_array_equal(mine, ref.numpy())
+        mine = get_rule(name).intervene(betas, **inputs_for(name, x))
+        np.testing.assert_array_equal(mine, ref)
 
 
 def test_intervene_shapes():

@@ -10,28 +10,23 @@ import numpy as np
 import pytest
 
 from ppl_ood.cli import main as cli_main
-from ppl_ood.evaluate import Curve, evaluate_at, sweep
-from ppl_ood.experiment import (
-    ExperimentConfig,
-    list_experiments,
-    load_experiment,
-    reproduce,
-)
-from ppl_ood.experiment_run import Run
-from ppl_ood.experiment_tasks import read_result
+from ppl_ood.evaluation.curves import Curve
+from ppl_ood.evaluation.rules import evaluate_at, sweep
+from ppl_ood.experiment import ExperimentConfig, list_experiments, load_experiment, reproduce
+from ppl_ood.experiment.run import Run
+from ppl_ood.experiment.tasks import read_result
 
 # Small enough for the test suite, large enough that every set has crashes and non-crashes.
 TINY = {
     "motions": 48,
-    "vae_epochs": 1,
     "predictor_epochs": 1,
     "samples": 3,
-    "members": 2,
     "test_motions": 24,
     "train_eval_motions": 12,
     "nll_samples": 2,
-    "mcmc_motions": 1,
-    "mcmc_warmup": 4,
+    "vae": {"epochs": 1},
+    "families": {"bootstrap": {"num_members": 2}},
+    "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4}},
     "recon_images": 2,
     "latent_images": 4,
     "latent_samples": 3,
@@ -191,8 +186,10 @@ def test_deterministic_plus_nll_thresholds_come_from_the_training_environment(ti
 
 def test_mcmc_row_reports_diagnostics_on_its_subset(tiny_run):
     _, _, report = tiny_run
-    m = report["sets"]["test_cones"]["mcmc"]["seed_0"]
-    assert m["motions"] == 1 and m["seconds_per_image"] > 0
+    sub = report["sets"]["test_cones"]["subsets"]["deterministic+vae-mcmc"]
+    m = sub["seed_0"]
+    assert sub["label"] == "Deterministic + VAE (MCMC)"
+    assert m["motions"] == 1 and m["seconds_per_image"] > 0 and m["r_hat_max"] >= 1.0
     assert m["amortized_same_motions"]["n_motions"] == 1
 
 

@@ -5,15 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ppl_ood.risk import (
-    T_MAX,
-    TTCMethod,
-    intervene,
-    intervene_deterministic,
-    intervene_nll,
-    time_to_collision,
-)
-from ppl_ood.sim.car import DT, HORIZON
+from ppl_ood.evaluation.rules import get_rule
+from ppl_ood.evaluation.ttc import T_MAX, TTCMethod, time_to_collision
+from ppl_ood.task import DT, HORIZON
 
 
 def step_curve(t: int) -> torch.Tensor:
@@ -75,12 +69,13 @@ def test_ttc_rejects_bad_input():
 
 
 def test_intervention_rules():
-    mean = torch.tensor([1.0, 3.0, 3.0, 4.0])
-    std = torch.tensor([0.0, 0.5, 2.0, 0.0])
-    assert intervene(mean, std, 0.0).tolist() == [True, False, False, False]
-    assert intervene(mean, std, 1.0).tolist() == [True, False, True, False]
-    grid = intervene(mean, std, torch.tensor([0.0, 1.0, 3.0]))
+    mean = [1.0, 3.0, 3.0, 4.0]
+    std = [0.0, 0.5, 2.0, 0.0]
+    unc, det, nll = get_rule("uncertainty"), get_rule("deterministic"), get_rule("nll")
+    assert unc.intervene(0.0, ttc_mean=mean, ttc_std=std).tolist() == [True, False, False, False]
+    assert unc.intervene(1.0, ttc_mean=mean, ttc_std=std).tolist() == [True, False, True, False]
+    grid = unc.intervene([0.0, 1.0, 3.0], ttc_mean=mean, ttc_std=std)
     assert grid.shape == (3, 4) and grid[2].tolist() == [True, True, True, False]
-    assert intervene_deterministic(mean, 1.5).tolist() == [True, True, True, False]
-    assert intervene_deterministic(mean, torch.tensor([0.0, 2.5])).shape == (2, 4)
-    assert intervene_nll(torch.tensor([1.0, 5.0]), 2.0).tolist() == [False, True]
+    assert det.intervene(1.5, ttc_mean=mean).tolist() == [True, True, True, False]
+    assert det.intervene([0.0, 2.5], ttc_mean=mean).shape == (2, 4)
+    assert nll.intervene(2.0, nll=[1.0, 5.0]).tolist() == [False, True]

@@ -1,14 +1,24 @@
-"""Bayesian families over the collision predictor's weights, chosen by name.
+"""Bayesian families over the collision predictor's weights, chosen by registered name.
 
-``get_family(name, **options)`` builds one; ``FAMILIES`` maps each :class:`FamilyName` to its
-class. Every family offers the same interface (see :class:`~.base.PredictorFamily`): ``model``,
-``guide``, ``elbo``, ``predict_probs (S, B, 16)``, ``posterior_samples``, ``state`` /
-``load_state`` / ``from_state`` and ``config``.
+``get_family(name, **options)`` builds one; :data:`~ppl_ood.registry.FAMILIES` is the open
+registry (``@register_family("name")`` adds one). Every family offers the same interface (see
+:class:`~.base.PredictorFamily`): ``model``, ``guide``, ``elbo``, ``predict_probs (S, B, 16)``,
+``posterior_samples``, ``state`` / ``load_state`` / ``from_state`` and ``config``.
+
+The built-ins:
+
+- ``deterministic``: MAP point estimate (Delta guide, Gaussian prior), the paper's deterministic
+  baseline.
+- ``bootstrap``: K members, each MAP-fit to its own bootstrap resample; the posterior is the
+  uniform mixture of their point masses (Efron 1994; Osband et al. 2016).
+- ``concrete_dropout``: MC dropout with learned per-layer rates (Gal, Hron & Kendall 2017).
+- ``bbb``: Bayes-by-backprop (Blundell et al. 2015), mean-field Gaussian guide, Gaussian prior
+  (default) or the scale-mixture prior.
 """
 
 from __future__ import annotations
 
-from enum import Enum
+import inspect
 
 from ppl_ood.models.families.base import (
     OBS_SITE,
@@ -21,41 +31,24 @@ from ppl_ood.models.families.bbb import BBBFamily, BBBPrior
 from ppl_ood.models.families.bootstrap import BootstrapFamily
 from ppl_ood.models.families.concrete_dropout import ConcreteDropoutFamily
 from ppl_ood.models.families.deterministic import DeterministicFamily
+from ppl_ood.registry import FAMILIES, register_family
 
-from ppl_ood.config import choose
-
-
-class FamilyName(str, Enum):
-    """Names of the variational families over the predictor's weights."""
-
-    DETERMINISTIC = "deterministic"
-    """MAP point estimate (Delta guide, Gaussian prior): the paper's deterministic baseline."""
-
-    BOOTSTRAP = "bootstrap"
-    """K members, each MAP-fit to its own bootstrap resample; the posterior is the uniform
-    mixture of their point masses (Efron 1994; Osband et al. 2016)."""
-
-    CONCRETE_DROPOUT = "concrete_dropout"
-    """MC dropout with learned per-layer rates (Gal, Hron & Kendall 2017)."""
-
-    BBB = "bbb"
-    """Bayes-by-backprop (Blundell et al. 2015): mean-field Gaussian guide, Gaussian prior
-    (default) or the scale-mixture prior."""
+FAMILIES.bind(PredictorFamily, "family_name")
+for _cls in (DeterministicFamily, BootstrapFamily, ConcreteDropoutFamily, BBBFamily):
+    register_family(_cls.family_name, _cls)
 
 
-FAMILIES: dict[FamilyName, type[PredictorFamily]] = {
-    FamilyName.DETERMINISTIC: DeterministicFamily,
-    FamilyName.BOOTSTRAP: BootstrapFamily,
-    FamilyName.CONCRETE_DROPOUT: ConcreteDropoutFamily,
-    FamilyName.BBB: BBBFamily,
-}
+def family_options(name: str) -> list[str]:
+    """The constructor options of the family ``name`` (what ``[families.NAME]`` may set)."""
+    cls = FAMILIES.get(name, "family")
+    return [p for p in inspect.signature(cls.__init__).parameters if p not in ("self",)]
 
 
-def get_family(name: str | FamilyName, **options) -> PredictorFamily:
-    """Build the family ``name`` with its ``options`` (constructor keyword arguments).
+def get_family(name: str, **options) -> PredictorFamily:
+    """Build the family registered as ``name`` with its ``options`` (constructor arguments).
 
     Args:
-        name: A :class:`FamilyName` or its value (``"deterministic"``, ``"bbb"``, ...).
+        name: A registered name (``"deterministic"``, ``"bbb"``, or one of a plugin).
         **options: Keyword arguments of the family's class (``net_config``, ``prior_scale``,
             ``seed`` and the family's own, e.g. ``num_members`` for ``bootstrap``).
 
@@ -63,38 +56,26 @@ def get_family(name: str | FamilyName, **options) -> PredictorFamily:
         The untrained family (a :class:`PredictorFamily`).
 
     Raises:
-        UnknownNameError: If ``name`` is not a registered family (the message lists them).
+        UnknownNameError: If ``name`` is not registered (the message lists the registered ones).
         ValueError: If an option is not one of the family's constructor arguments.
     """
-    import inspect
-
-    member = choose(FamilyName, name, "family")
-    if member not in FAMILIES:
-        from ppl_ood.config import unknown_name
-
-        raise unknown_name("family", name, [m.value for m in FAMILIES])
-    cls = FAMILIES[member]
-    valid = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]
+    cls = FAMILIES.get(name, "family")
+    valid = family_options(name)
     bad = sorted(set(options) - set(valid))
     if bad:
         raise ValueError(
-            f"family {member.value!r}: unknown option(s) {bad}; valid options are {valid}"
+            f"family {cls.family_name!r}: unknown option(s) {bad}; valid options are {valid}"
         )
     return cls(**options)
 
 
-def family_class(name: str | FamilyName) -> type[PredictorFamily]:
+def family_class(name: str) -> type[PredictorFamily]:
     """The class registered under ``name`` (for ``from_state``).
 
     Raises:
-        UnknownNameError: If ``name`` is not a registered family (the message lists them).
+        UnknownNameError: If ``name`` is not registered (the message lists the registered ones).
     """
-    member = choose(FamilyName, name, "family")
-    if member not in FAMILIES:
-        from ppl_ood.config import unknown_name
-
-        raise unknown_name("family", name, [m.value for m in FAMILIES])
-    return FAMILIES[member]
+    return FAMILIES.get(name, "family")
 
 
 __all__ = [
@@ -107,9 +88,9 @@ __all__ = [
     "OBS_SITE",
     "PROBS_SITE",
     "WEIGHT_SITE",
-    "FamilyName",
     "FlatLayout",
     "PredictorFamily",
     "family_class",
+    "family_options",
     "get_family",
 ]

@@ -28,11 +28,12 @@ from typing import Any, ClassVar
 import pyro
 import pyro.distributions as dist
 import torch
+from torch import Tensor, nn
+
 from ppl_ood.models.families.distributions import DiagNormalPrior, PointMass  # noqa: F401 (re-export)
 from ppl_ood.models.predictor import CollisionPredictor
 from ppl_ood.models.pyro_params import data_plate
 from ppl_ood.models.validate import validate_batch, validate_num_samples
-from torch import Tensor, nn
 
 WEIGHT_SITE = "w"
 """Name of the (flat) weight site of every family's model."""

@@ -23,13 +23,13 @@ from enum import Enum
 import pyro
 import pyro.distributions as dist
 import torch
-from ppl_ood.models.families.base import WEIGHT_SITE, PredictorFamily
-from ppl_ood.models.families.guides import MeanFieldNormalGuide
 from pyro import poutine
 from torch import Tensor, nn
 from torch.distributions import constraints
 
 from ppl_ood.config import choose
+from ppl_ood.models.families.base import WEIGHT_SITE, PredictorFamily
+from ppl_ood.models.families.guides import MeanFieldNormalGuide
 
 
 class BBBPrior(str, Enum):

@@ -21,11 +21,12 @@ import numpy as np
 import pyro
 import pyro.distributions as dist
 import torch
+from torch import Tensor, nn
+
 from ppl_ood.models.families.base import WEIGHT_SITE, PredictorFamily
 from ppl_ood.models.families.deterministic import DeterministicFamily
 from ppl_ood.models.families.distributions import PointMass
 from ppl_ood.models.pyro_params import bind_param
-from torch import Tensor, nn
 
 
 class BootstrapFamily(PredictorFamily):

@@ -33,11 +33,12 @@ import math
 import pyro
 import pyro.distributions as dist
 import torch
+from torch import Tensor, nn
+from torch.distributions import constraints
+
 from ppl_ood.models.families.base import WEIGHT_SITE, PredictorFamily
 from ppl_ood.models.predictor import DROPOUT_LAYERS, CollisionPredictor
 from ppl_ood.models.pyro_params import bind_param
-from torch import Tensor, nn
-from torch.distributions import constraints
 
 
 class ConcreteDropoutFamily(PredictorFamily):

@@ -12,9 +12,10 @@ returns ``S`` identical copies.
 from __future__ import annotations
 
 import torch
+from torch import Tensor, nn
+
 from ppl_ood.models.families.base import PredictorFamily
 from ppl_ood.models.families.guides import PointMassGuide
-from torch import Tensor, nn
 
 
 class DeterministicFamily(PredictorFamily):

@@ -16,11 +16,12 @@ import pyro
 import pyro.distributions as dist
 import torch
 import torch.nn.functional as F
+from pyro import poutine
+from torch import Tensor, nn
+
 from ppl_ood.models.families.base import WEIGHT_SITE
 from ppl_ood.models.families.distributions import PointMass
 from ppl_ood.models.pyro_params import bind_param
-from pyro import poutine
-from torch import Tensor, nn
 
 
 def inv_softplus(x: float) -> float:

@@ -20,10 +20,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any
 
+from ppl_ood import atomic
 from ppl_ood.data.storage import file_sha256
 
 MANIFEST_VERSION = 1
@@ -47,17 +47,8 @@ def config_sha256(config: dict) -> str:
 
 
 def write_json_atomic(path: str | Path, data: Any) -> Path:
-    """Write ``data`` as indented JSON to a temporary file and rename it onto ``path``."""
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "w") as fh:
-            json.dump(data, fh, indent=2, sort_keys=True)
-            fh.write("\n")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    """Write ``data`` as indented JSON (2 spaces, sorted keys) onto ``path`` atomically."""
+    return atomic.write_json_atomic(path, data, indent=2)
 
 
 def read_json(path: str | Path) -> Any | None:

@@ -41,18 +41,14 @@ import math
 
 import numpy as np
 
-SPEED = 2.0
-"""Forward speed of the rear-axle midpoint (m/s)."""
-DT = 0.25
-"""Control step (s)."""
-HORIZON = 16
-"""Steps per motion (4 s)."""
-MAX_STEER_DEG = 30.0
-"""Steering limit (degrees); action 1.0 is this angle (positive = left turn)."""
-IMAGE_SHAPE = (36, 64, 3)
-"""Camera image (height, width, channel), uint8 RGB."""
-CRASH_STEP_2S = 7
-"""Index into ``collided`` for a crash within 2 s (8 steps of 0.25 s)."""
+from ppl_ood.task import (  # noqa: F401 (the task constants, re-exported for the simulator)
+    CRASH_STEP_2S,
+    DT,
+    HORIZON,
+    IMAGE_SHAPE,
+    MAX_STEER_DEG,
+    SPEED,
+)
 
 WHEELBASE = 0.25
 """Distance rear axle - front axle (m)."""

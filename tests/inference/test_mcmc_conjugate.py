@@ -10,8 +10,9 @@ import json
 
 import pytest
 import torch
-from ppl_ood.inference.mcmc import MCMCKernelName, MCMCResult, mcmc_encoder_posterior
 from torch.distributions import Independent, Normal
+
+from ppl_ood.inference.mcmc import MCMCKernelName, MCMCResult, mcmc_encoder_posterior
 
 
 class LinearGaussianDecoder:

@@ -7,18 +7,20 @@ import json
 import numpy as np
 import pytest
 import torch
-from ppl_ood.inference.predictive import (
-    EncoderPosterior,
-    PredictiveResult,
-    images_from_uint8,
-    posterior_predictive,
-)
+
+from ppl_ood.inference.encoders import get_encoder
+from ppl_ood.inference.predictive import PredictiveResult, images_from_uint8, posterior_predictive
 from ppl_ood.models.families import FAMILIES, get_family
 from ppl_ood.models.vae import VAE
+from ppl_ood.registry import ENCODERS
 
 TINY_NET = {"channels": (4, 4, 4, 4), "feature_dim": 8, "embed_dim": 4, "hidden_dim": 8,
             "head_dim": 4}  # fmt: skip
 S, B, D = 6, 3, 4
+#: Small options of the encoders that have some (the MCMC kernel at a few steps).
+ENCODER_OPTIONS = {
+    "mcmc": {"warmup_steps": 4, "num_chains": 2, "max_leapfrog": 4, "mode_steps": 10},
+}
 
 
 def tiny_family(name):
@@ -42,15 +44,16 @@ def batch():
     return images, actions
 
 
-@pytest.mark.parametrize("family", [f.value for f in FAMILIES])
-@pytest.mark.parametrize("encoder", list(EncoderPosterior))
+@pytest.mark.parametrize("family", FAMILIES.names())
+@pytest.mark.parametrize("encoder", ENCODERS.names())
 def test_predictive_shapes(vae, batch, family, encoder):
     images, actions = batch
     fam = tiny_family(family)
-    mcmc_kwargs = {"warmup_steps": 4, "num_chains": 2, "max_leapfrog": 4, "mode_steps": 10}
+    opts = ENCODER_OPTIONS.get(encoder, {})
+    needs_vae = get_encoder(encoder, **opts).needs_vae
     res = posterior_predictive(
-        None if encoder is EncoderPosterior.NONE else vae, fam, images, actions,
-        encoder=encoder, num_samples=S, mcmc_kwargs=mcmc_kwargs, seed=1,
+        vae if needs_vae else None, fam, images, actions,
+        encoder=encoder, num_samples=S, encoder_options=opts, seed=1,
     )  # fmt: skip
     assert isinstance(res, PredictiveResult)
     assert res.probs.shape == (S, B, 16) and res.probs.dtype == torch.float32
@@ -60,10 +63,11 @@ def test_predictive_shapes(vae, batch, family, encoder):
     assert res.mean_probs.shape == (B, 16)
     assert ((res.ttc >= 0.25) & (res.ttc <= 4.0)).all() and (res.ttc_std >= 0).all()
     d = json.loads(json.dumps(res.to_dict()))
-    assert d["config"]["encoder"] == encoder.value and len(d["ttc_mean"]) == B
-    assert (res.mcmc is not None) == (encoder is EncoderPosterior.MCMC)
-    if encoder is EncoderPosterior.MCMC:
+    assert d["config"]["encoder"] == encoder and len(d["ttc_mean"]) == B
+    assert (res.mcmc is not None) == (encoder == "mcmc")
+    if encoder == "mcmc":
         assert res.mcmc.samples.shape == (B, S, D)
+        assert set(res.diagnostics) == {"r_hat", "ess", "divergences"}
 
 
 def test_same_seed_same_answer(vae, batch):

@@ -19,12 +19,13 @@ import pyro
 import pyro.distributions as dist
 import pytest
 import torch
+from torch import nn
+
 from ppl_ood.inference.svi import TrainConfig, fit_svi
 from ppl_ood.models.elbo import MeanField_ELBO
 from ppl_ood.models.families.base import WEIGHT_SITE
 from ppl_ood.models.families.distributions import DiagNormalPrior
 from ppl_ood.models.families.guides import MeanFieldNormalGuide, PointMassGuide
-from torch import nn
 
 N, D, SIGMA, S0 = 100, 3, 0.5, 1.0
 

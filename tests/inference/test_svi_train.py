@@ -7,11 +7,12 @@ from types import SimpleNamespace
 
 import pytest
 import torch
+
+from ppl_ood.checkpoint import META_FILE
 from ppl_ood.inference.svi import TrainConfig, TrainRecord, fit_svi, train_family, train_vae
 from ppl_ood.models.families import FAMILIES, get_family
+from ppl_ood.models.io import load_family, load_vae
 from ppl_ood.models.vae import VAE
-
-from ppl_ood.checkpoint import META_FILE, load_family, load_vae
 
 SMALL_NET = {"channels": [8, 8, 8, 8], "feature_dim": 32, "hidden_dim": 16, "head_dim": 8}
 
@@ -36,7 +37,7 @@ def _family(name, **kw):
     return get_family(name, net_config=SMALL_NET, **opts, **kw)
 
 
-@pytest.mark.parametrize("name", [m.value for m in FAMILIES])
+@pytest.mark.parametrize("name", FAMILIES.names())
 def test_train_family_smoke_and_checkpoint(tmp_path, name):
     train, val = _split()
     fam = _family(name)

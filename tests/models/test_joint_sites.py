@@ -6,11 +6,12 @@ import pyro
 import pyro.poutine as poutine
 import pytest
 import torch
+from pyro.poutine.util import prune_subsample_sites
+
 from ppl_ood.inference.predictive import SinglePassPredictive
 from ppl_ood.models.families import get_family
 from ppl_ood.models.joint import SITES, DecodeMode, amortized_guide, joint_model
 from ppl_ood.models.vae import VAE
-from pyro.poutine.util import prune_subsample_sites
 
 TINY_NET = {"channels": (4, 4, 4, 4), "feature_dim": 8, "embed_dim": 4, "hidden_dim": 8,
             "head_dim": 4}  # fmt: skip

@@ -8,19 +8,20 @@ import pyro
 import pytest
 import torch
 import torch.nn.functional as F
+
 from ppl_ood.models.elbo import MeanField_ELBO
-from ppl_ood.models.families import FAMILIES, PROBS_SITE, WEIGHT_SITE, FamilyName, get_family
+from ppl_ood.models.families import FAMILIES, PROBS_SITE, WEIGHT_SITE, get_family
 
 
 def _batch(b=4):
     return torch.rand(b, 3, 36, 64), torch.rand(b, 16) * 2 - 1, (torch.rand(b, 16) < 0.3).float()
 
 
-def test_registry_covers_every_name():
-    assert set(FAMILIES) == set(FamilyName)
+def test_registry_covers_every_builtin_name():
+    assert {"deterministic", "bootstrap", "concrete_dropout", "bbb"} <= set(FAMILIES.names())
     for name, cls in FAMILIES.items():
-        assert cls.family_name == name.value
-        assert FamilyName(name).__doc__  # documented
+        assert cls.family_name == name
+        assert cls.__doc__  # documented
 
 
 def test_bootstrap_members_are_an_empirical_posterior():
@@ -126,7 +127,7 @@ def test_stochastic_families_vary_and_deterministic_does_not():
             opts = {"init_scale": 0.05}
         p = get_family(name, **opts).predict_probs(x, a, num_samples=6)
         spread = float(p.std(0).max())
-        if name == FamilyName.DETERMINISTIC:
+        if name == "deterministic":
             assert spread == 0.0
         else:
             assert spread > 0.0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+
 from ppl_ood.models.pixel_likelihood import DiscretizedLogistic
 
 LEVELS = torch.arange(256, dtype=torch.float64) / 255

@@ -5,10 +5,12 @@ from __future__ import annotations
 import pyro
 import pytest
 import torch
+
 from ppl_ood.models.families import FAMILIES, PROBS_SITE, WEIGHT_SITE, get_family
 from ppl_ood.models.predictor import CollisionPredictor
-from ppl_ood.models.vae import VAE, Likelihood, PixelScale
+from ppl_ood.models.vae import VAE, PixelScale
 from ppl_ood.models.validate import HORIZON, IMAGE_CHW
+from ppl_ood.registry import LIKELIHOODS
 
 B = 3
 
@@ -31,7 +33,7 @@ def test_constants_match_simulator():
 
 
 @pytest.mark.parametrize("pixel_scale", list(PixelScale))
-@pytest.mark.parametrize("likelihood", list(Likelihood))
+@pytest.mark.parametrize("likelihood", LIKELIHOODS.names())
 def test_vae_shapes(likelihood, pixel_scale):
     vae = VAE(likelihood=likelihood, pixel_scale=pixel_scale)
     x, _ = _batch()
@@ -97,7 +99,7 @@ def test_predictor_vmaps_over_weight_samples():
     torch.testing.assert_close(batched, looped, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("name", [m.value for m in FAMILIES])
+@pytest.mark.parametrize("name", FAMILIES.names())
 def test_predict_probs_shape_and_range(name):
     fam = _family(name)
     x, a = _batch()
@@ -108,7 +110,7 @@ def test_predict_probs_shape_and_range(name):
     assert samples[WEIGHT_SITE].shape == (5, fam.num_weights)
 
 
-@pytest.mark.parametrize("name", [m.value for m in FAMILIES])
+@pytest.mark.parametrize("name", FAMILIES.names())
 def test_model_guide_sites(name):
     fam = _family(name)
     x, a = _batch()
@@ -122,7 +124,7 @@ def test_model_guide_sites(name):
         assert not model.nodes[WEIGHT_SITE]["cond_indep_stack"]
 
 
-@pytest.mark.parametrize("name", [m.value for m in FAMILIES])
+@pytest.mark.parametrize("name", FAMILIES.names())
 def test_predictive_with_posterior_samples_matches_predict_probs(name):
     fam = _family(name)
     x, a = _batch()

@@ -6,6 +6,7 @@ import math
 
 import pyro.distributions as dist
 import torch
+
 from ppl_ood.models.vae import VAE, importance_nll
 
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import pytest
 import torch
-from ppl_ood.models.families import FAMILIES, get_family
-from ppl_ood.models.predictor import CollisionPredictor
-from ppl_ood.models.vae import VAE, Likelihood
 
 from ppl_ood.config import UnknownNameError
+from ppl_ood.models.families import FAMILIES, get_family
+from ppl_ood.models.predictor import CollisionPredictor
+from ppl_ood.models.vae import VAE
 
 
 def _ok(b=2):
@@ -33,7 +33,7 @@ BAD_ACTIONS = [
 ]
 
 
-@pytest.mark.parametrize("name", [m.value for m in FAMILIES])
+@pytest.mark.parametrize("name", FAMILIES.names())
 @pytest.mark.parametrize("images,match", BAD_IMAGES)
 def test_bad_images_for_families(name, images, match):
     fam = get_family(name, **({"num_members": 2} if name == "bootstrap" else {}))
@@ -88,7 +88,7 @@ def test_unknown_family_lists_valid_names():
 def test_unknown_likelihood_lists_valid_names():
     with pytest.raises(UnknownNameError, match=r"likelihood: unknown name .*discretized_logistic"):
         VAE(likelihood="poisson")
-    assert VAE(likelihood="gaussian").likelihood_name is Likelihood.GAUSSIAN
+    assert VAE(likelihood="gaussian").likelihood_name == "gaussian"
 
 
 def test_bad_family_options():

@@ -1,33 +1,21 @@
-"""The run folder of an experiment and its stages (see :mod:`ppl_ood.experiment` for the layout).
+"""The stages of an experiment's run folder (its paths: :mod:`ppl_ood.experiment.layout`).
 
-:class:`Run` knows where every file of a run lives and turns the config into task specs for
-:mod:`ppl_ood.experiment_tasks`; each stage method runs its tasks (in worker processes) and
+:class:`Run` turns the config into task specs for
+:mod:`ppl_ood.experiment.tasks`; each stage method runs its tasks (in worker processes) and
 records its wall time in ``timings.json``.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ppl_ood.experiment import TRAIN_SET, ExperimentConfig
-
-#: Prediction rows of a family: (row suffix, encoder, trained on reconstructions).
-VAE_SUFFIX = "+vae"
-RECON_SUFFIX = "-recon"
-MCMC_SUFFIX = "+vae-mcmc"
-NLL_ROW = "nll"
-
-
-def _atomic_json(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+from ppl_ood.atomic import write_json_atomic
+from ppl_ood.experiment.config import TRAIN_SET, ExperimentConfig
+from ppl_ood.experiment.layout import NLL_ROW, Row, RunLayout
 
 
 def _num_motions(path: Path) -> int:
@@ -37,8 +25,8 @@ def _num_motions(path: Path) -> int:
         return int(f["images"].shape[0])
 
 
-class Run:
-    """Paths and stages of one run folder.
+class Run(RunLayout):
+    """The stages of one run folder (its paths: :class:`~ppl_ood.experiment.layout.RunLayout`).
 
     Args:
         cfg: The resolved experiment.
@@ -50,48 +38,18 @@ class Run:
     def __init__(
         self, cfg: ExperimentConfig, root: Path, workers: int = 2, progress: bool = True
     ) -> None:
-        self.cfg, self.root = cfg, Path(root)
+        super().__init__(root, cfg.scenario, cfg.train_envs)
+        self.cfg = cfg
         self.workers, self.progress = workers, progress
-
-    # ------------------------------------------------------------------ paths
-    def data_file(self, env: str) -> Path:
-        """``data/<scenario>/<env>.h5``."""
-        return self.root / "data" / self.cfg.scenario / f"{env}.h5"
-
-    def train_files(self) -> list[str]:
-        """The training environments' files."""
-        return [str(self.data_file(e)) for e in self.cfg.train_envs]
-
-    def checkpoint(self, seed: int, model: str) -> Path:
-        """``seed_<s>/checkpoints/<model>`` (``vae``, a family, or ``<family>-recon``)."""
-        return self.root / f"seed_{seed}" / "checkpoints" / model
-
-    def prediction(self, seed: int, eval_set: str, row: str) -> Path:
-        """``seed_<s>/predictions/<set>/<row>.h5``."""
-        return self.root / f"seed_{seed}" / "predictions" / eval_set / f"{row}.h5"
-
-    def drive_file(self, env: str) -> Path:
-        """``drives/<env>.h5``: a drive and the predicted uncertainty along it."""
-        return self.root / "drives" / f"{env}.h5"
-
-    # ------------------------------------------------------------------ bookkeeping
-    def _time(self, stage: str, seconds: float) -> None:
-        path = self.root / "timings.json"
-        t = json.loads(path.read_text()) if path.is_file() else {}
-        t[stage] = t.get(stage, 0.0) + seconds
-        _atomic_json(path, t)
-
-    def timings(self) -> dict:
-        """Wall seconds spent per stage so far, summed over resumed runs."""
-        path = self.root / "timings.json"
-        return json.loads(path.read_text()) if path.is_file() else {}
 
     def write_config(self) -> None:
         """Write ``config.json``; refuse a folder that holds a run of other settings."""
         from ppl_ood.checkpoint import package_versions
 
         path = self.root / "config.json"
-        mine = {k: v for k, v in self.cfg.to_dict().items() if k != "source"}
+        mine = {
+            k: v for k, v in self.cfg.to_dict().items() if k not in ("source", "scenarios_dirs")
+        }
         if path.is_file():
             old = json.loads(path.read_text())
             theirs = old.get("experiment", {})
@@ -104,7 +62,7 @@ class Run:
             done = old.get("seeds", [])
         else:
             done = []
-        _atomic_json(
+        write_json_atomic(
             path,
             {
                 "experiment": mine,
@@ -119,16 +77,12 @@ class Run:
         path = self.root / "config.json"
         conf = json.loads(path.read_text())
         conf["seeds"] = sorted(set(conf.get("seeds", [])) | {seed})
-        _atomic_json(path, conf)
-
-    def all_seeds(self) -> list[int]:
-        """The seeds whose predictions are all finished (from ``config.json``)."""
-        return json.loads((self.root / "config.json").read_text())["seeds"]
+        write_json_atomic(path, conf)
 
     def _run(self, stage: str, tasks: list[tuple[str, dict]]) -> list[dict]:
         import torch
 
-        from ppl_ood.experiment_tasks import run_task
+        from ppl_ood.experiment.tasks import run_task
         from ppl_ood.parallel import run_tasks
 
         threads = torch.get_num_threads()  # in-process tasks (one worker) set one thread
@@ -139,7 +93,7 @@ class Run:
             )
         finally:
             torch.set_num_threads(threads)
-        self._time(stage, time.perf_counter() - t0)
+        self.record_time(stage, time.perf_counter() - t0)
         return out
 
     # ------------------------------------------------------------------ stages
@@ -150,12 +104,13 @@ class Run:
 
         c = self.cfg
         envs = list(dict.fromkeys((*c.train_envs, *c.test_envs)))
-        jobs = [(get_env(c.scenario, e), self.data_file(e)) for e in envs]
+        dirs = list(c.scenarios_dirs) or None
+        jobs = [(get_env(c.scenario, e, dirs), self.data_file(e)) for e in envs]
         t0 = time.perf_counter()
         generate_many(
             jobs, c.motions, c.data_seed, workers=self.workers, resume=True, progress=self.progress
         )
-        self._time("data", time.perf_counter() - t0)
+        self.record_time("data", time.perf_counter() - t0)
 
     def _train_spec(self, seed: int, model: str, epochs: int, **extra) -> dict:
         c = self.cfg
@@ -168,45 +123,33 @@ class Run:
             "lr": c.lr,
             "patience": c.patience,
             "val_fraction": c.val_fraction,
+            "plugins": list(c.plugins),
             "progress": False,
             **extra,
         }
 
+    def _family_spec(self, seed: int, fam: str, recon: bool) -> dict:
+        row = Row(fam, "amortized" if recon else "none", recon)
+        return self._train_spec(
+            seed,
+            row.model,
+            self.cfg.predictor_epochs,
+            kind="family",
+            family=fam,
+            options=self.cfg.family_kwargs(fam),
+            vae=str(self.checkpoint(seed, "vae")) if recon else None,
+        )
+
     def train(self, seed: int) -> None:
         """Train the VAE and every family, then the families trained on reconstructions."""
         c = self.cfg
-        first = [("train", self._train_spec(seed, "vae", c.vae_epochs, kind="vae"))]
-        for fam in c.families:
-            first.append(
-                (
-                    "train",
-                    self._train_spec(
-                        seed,
-                        fam,
-                        c.predictor_epochs,
-                        kind="family",
-                        family=fam,
-                        members=c.members,
-                        vae=None,
-                    ),
-                )
-            )
+        vae = self._train_spec(
+            seed, "vae", c.vae["epochs"], kind="vae", vae_config=c.vae_config()
+        )
+        first = [("train", vae)]
+        first += [("train", self._family_spec(seed, fam, False)) for fam in c.families]
         self._run(f"train (seed {seed})", first)
-        recon = [
-            (
-                "train",
-                self._train_spec(
-                    seed,
-                    fam + RECON_SUFFIX,
-                    c.predictor_epochs,
-                    kind="family",
-                    family=fam,
-                    members=c.members,
-                    vae=str(self.checkpoint(seed, "vae")),
-                ),
-            )
-            for fam in c.recon_families
-        ]
+        recon = [("train", self._family_spec(seed, fam, True)) for fam in c.recon_families]
         if recon:
             self._run(f"train on reconstructions (seed {seed})", recon)
 
@@ -228,77 +171,76 @@ class Run:
         pick = np.sort(rng.choice(pool, size=min(k, len(pool)), replace=False))
         return files, [int(i) for i in pick]
 
-    def rows(self) -> list[str]:
-        """The prediction rows of every evaluated set (without the NLL and MCMC rows)."""
+    def rows(self) -> list[Row]:
+        """The rows evaluated on every motion of a set (the curves and tables), in table order."""
         c = self.cfg
         rows = []
         for fam in c.families:
-            rows += [fam, fam + VAE_SUFFIX]
-        rows += [fam + RECON_SUFFIX + VAE_SUFFIX for fam in c.recon_families]
+            for enc in c.encoders:
+                where = c.encoder_setting(enc)
+                if where["motions"] == 0 and fam in where["families"]:
+                    rows.append(Row(fam, enc))
+        rows += [Row(fam, "amortized", recon=True) for fam in c.recon_families]
         return rows
 
+    def subset_rows(self) -> list[Row]:
+        """Rows of encoders evaluated on the first ``motions`` motions of each set only (MCMC)."""
+        c = self.cfg
+        return [
+            Row(fam, enc)
+            for enc in c.encoders
+            for fam in c.families
+            if c.encoder_setting(enc)["motions"] > 0 and fam in c.encoder_setting(enc)["families"]
+        ]
+
+    def row_map(self) -> dict[str, Row]:
+        """Every row by its key (file stem)."""
+        return {r.key: r for r in [*self.rows(), *self.subset_rows()]}
+
+    def _predict_spec(self, seed: int, row: Row, base: dict, idx: list[int], eval_set: str):
+        c = self.cfg
+        where = c.encoder_setting(row.encoder)
+        n = where["motions"]
+        return {
+            **base,
+            "indices": idx[:n] if n else idx,
+            "encoder": row.encoder,
+            "encoder_options": c.encoder_kwargs(row.encoder),
+            "vae": None if row.encoder == "none" else str(self.checkpoint(seed, "vae")),
+            "predictor": str(self.checkpoint(seed, row.model)),
+            "batch": where["batch"],
+            "out": str(self.prediction(seed, eval_set, row)),
+        }
+
     def predict(self, seed: int) -> None:
-        """Predict every row on every evaluated set, the NLL of x*, and the MCMC rows."""
+        """Predict every row on every evaluated set, the NLL of x*, and the subset rows."""
         c = self.cfg
         vae = str(self.checkpoint(seed, "vae"))
         tasks = []
         for eval_set in c.eval_sets:
             files, idx = self.eval_indices(eval_set, seed)
-            base = {"files": files, "samples": c.samples, "ttc": c.ttc, "seed": seed, "batch": 32}
-            if c.mcmc_family and c.mcmc_motions > 0:
-                tasks.append(
-                    (
-                        "predict",
-                        {
-                            **base,
-                            "indices": idx[: c.mcmc_motions],
-                            "encoder": "mcmc",
-                            "vae": vae,
-                            "predictor": str(self.checkpoint(seed, c.mcmc_family)),
-                            "mcmc_chains": c.mcmc_chains,
-                            "mcmc_warmup": c.mcmc_warmup,
-                            "batch": 8,
-                            "out": str(
-                                self.prediction(seed, eval_set, c.mcmc_family + MCMC_SUFFIX)
-                            ),
-                        },
-                    )
-                )
-            for row in self.rows():
-                model = row.removesuffix(VAE_SUFFIX)
-                use_vae = row.endswith(VAE_SUFFIX)
-                tasks.append(
-                    (
-                        "predict",
-                        {
-                            **base,
-                            "indices": idx,
-                            "encoder": "amortized" if use_vae else "none",
-                            "vae": vae if use_vae else None,
-                            "predictor": str(self.checkpoint(seed, model)),
-                            "out": str(self.prediction(seed, eval_set, row)),
-                        },
-                    )
-                )
-            tasks.append(
-                (
-                    "nll",
-                    {
-                        "files": files,
-                        "indices": idx,
-                        "vae": vae,
-                        "nll_samples": c.nll_samples,
-                        "seed": seed,
-                        "out": str(self.prediction(seed, eval_set, NLL_ROW)),
-                    },
-                )
-            )
+            base = {"files": files, "samples": c.samples, "ttc": c.ttc, "seed": seed}
+            base |= {"decode": c.vae["decode"], "plugins": list(c.plugins)}
+            for row in [*self.subset_rows(), *self.rows()]:
+                tasks.append(("predict", self._predict_spec(seed, row, base, idx, eval_set)))
+            nll = {
+                "files": files,
+                "indices": idx,
+                "vae": vae,
+                "nll_samples": c.nll_samples,
+                "seed": seed,
+                "plugins": list(c.plugins),
+                "out": str(self.prediction(seed, eval_set, NLL_ROW)),
+            }
+            tasks.append(("nll", nll))
         self._run(f"predict (seed {seed})", tasks)
         self.mark_done(seed)
 
     def drive_row(self) -> str:
         """The family whose uncertainty colours the drive figure (a stochastic one if any)."""
-        stochastic = [f for f in self.cfg.families if f != "deterministic"]
+        from ppl_ood.registry import FAMILIES
+
+        stochastic = [f for f in self.cfg.families if FAMILIES.get(f).stochastic]
         return (stochastic or list(self.cfg.families))[0]
 
     def drives(self) -> None:
@@ -309,7 +251,7 @@ class Run:
         t0 = time.perf_counter()
         for env in c.drive_envs:
             path = self.drive_file(env)
-            from ppl_ood.experiment_tasks import checkpoint_sha256, stored_request
+            from ppl_ood.experiment.tasks import checkpoint_sha256, stored_request
 
             request = {
                 "env": env,
@@ -324,21 +266,21 @@ class Run:
             if path.is_file() and stored_request(path) == json.loads(json.dumps(request)):
                 continue
             _drive_and_predict(self, env, request, path)
-        self._time("drives", time.perf_counter() - t0)
+        self.record_time("drives", time.perf_counter() - t0)
 
 
 def _drive_and_predict(run: Run, env: str, request: dict, path: Path) -> None:
     import torch
 
-    from ppl_ood.checkpoint import load_family, load_vae
     from ppl_ood.data.drive import drive
-    from ppl_ood.experiment_tasks import _write_h5
+    from ppl_ood.experiment.tasks import write_result
     from ppl_ood.inference.predictive import images_from_uint8, posterior_predictive
+    from ppl_ood.models.io import load_family, load_vae
     from ppl_ood.sim.scenarios import get_env
     from ppl_ood.sim.world import World
 
     t0 = time.perf_counter()
-    with World(get_env(run.cfg.scenario, env)) as world:
+    with World(get_env(run.cfg.scenario, env, list(run.cfg.scenarios_dirs) or None)) as world:
         rec = drive(world, request["steps"], seed=request["seed"])
         top, extent = world.top_down()
     fam = load_family(run.checkpoint(0, request["family"]))
@@ -366,4 +308,4 @@ def _drive_and_predict(run: Run, env: str, request: dict, path: Path) -> None:
         )
         arrays[f"ttc_std_{name}"] = res.ttc_std.numpy()
         arrays[f"ttc_mean_{name}"] = res.ttc_mean.numpy()
-    _write_h5(path, arrays, request, time.perf_counter() - t0)
+    write_result(path, arrays, request, time.perf_counter() - t0)

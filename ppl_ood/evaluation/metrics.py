@@ -1,7 +1,7 @@
 r"""Scores beyond the paper's curve: AUROC, AUPR, Brier, ECE and bootstrap intervals.
 
-The paper [V] reports only crashes averted against autonomy (:mod:`ppl_ood.evaluate`). These
-metrics summarise the same predictions without a decision threshold. Everything here is plain
+The paper [V] reports only crashes averted against autonomy (:mod:`ppl_ood.evaluation.curves`).
+These metrics summarise the same predictions without a decision threshold. Everything here is plain
 numpy (no torch), so it runs on saved arrays.
 
 =====================================  =====================================================
@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ppl_ood.sim.car import CRASH_STEP_2S
+from ppl_ood.task import CRASH_STEP_2S
 
 #: The number of equal-width bins of the expected calibration error.
 ECE_BINS = 15
@@ -106,7 +106,12 @@ def _probs_and_labels(probs: object, collided: object) -> tuple[np.ndarray, np.n
 
 # ----------------------------------------------------------------------------- ranking
 def average_ranks(x: np.ndarray) -> np.ndarray:
-    """Ranks 1..N of ``x`` (N,) with ties given their average rank (as ``scipy.stats.rankdata``)."""
+    """Ranks 1..N of ``x`` (N,) with ties given their average rank (as ``scipy.stats.rankdata``).
+
+    ``x`` must hold no NaN (the callers check); NaN propagates to every rank, as in ``rankdata``.
+    """
+    if np.isnan(x).any():
+        return np.full(x.shape, np.nan)
     order = np.argsort(x, kind="stable")
     xs = x[order]
     ends = np.flatnonzero(np.r_[xs[1:] != xs[:-1], True])  # last index of each tie group
@@ -244,7 +249,10 @@ def reliability_bins(probs: object, collided: object, n_bins: int = ECE_BINS) ->
     if int(n_bins) != n_bins or n_bins < 1:
         raise ValueError(f"n_bins: must be a positive integer, got {n_bins!r}")
     n_bins = int(n_bins)
-    idx = np.minimum((p * n_bins).astype(np.int64), n_bins - 1)  # (N, T)
+    edges = np.linspace(0.0, 1.0, n_bins + 1)
+    # By the returned edges exactly (floor(p * B) differs from them by one bin at some grid
+    # values, e.g. B = 10, p = 0.3, since linspace's edge 3 is 0.30000000000000004).
+    idx = np.clip(np.searchsorted(edges, p, side="right") - 1, 0, n_bins - 1)  # (N, T)
     steps = p.shape[1]
     flat = idx + n_bins * np.arange(steps)[None, :]  # (N, T) bin id per (step, bin)
     size = steps * n_bins
@@ -254,7 +262,7 @@ def reliability_bins(probs: object, collided: object, n_bins: int = ECE_BINS) ->
     with np.errstate(invalid="ignore", divide="ignore"):
         conf = np.where(counts > 0, sum_p / counts, np.nan)
         freq = np.where(counts > 0, sum_y / counts, np.nan)
-    return Reliability(np.linspace(0.0, 1.0, n_bins + 1), counts, conf, freq)
+    return Reliability(edges, counts, conf, freq)
 
 
 def expected_calibration_error(

@@ -1,4 +1,4 @@
-"""The worker tasks of an experiment (:mod:`ppl_ood.experiment`): train, predict, NLL.
+"""The worker tasks of an experiment (:mod:`ppl_ood.experiment.config`): train, predict, NLL.
 
 Each task is a top-level function of one JSON-able ``spec`` dict, so that it can run in a spawned
 worker process (:func:`ppl_ood.parallel.run_tasks`) or in another engine. It writes its own
@@ -14,7 +14,6 @@ nats per image. The spec is stored as the JSON attribute ``request``.
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -22,22 +21,21 @@ from typing import Any
 import h5py
 import numpy as np
 
+from ppl_ood.atomic import atomic_path
+
 #: The keys of a training spec that define the checkpoint (compared before skipping).
 _TRAIN_IGNORED = ("progress",)
 
 
-def _write_h5(path: Path, arrays: dict[str, np.ndarray], request: dict, seconds: float) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with h5py.File(tmp, "w") as f:
-            for k, v in arrays.items():
-                f.create_dataset(k, data=v)
-            f.attrs["request"] = json.dumps(request, sort_keys=True)
-            f.attrs["seconds"] = float(seconds)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+def write_result(
+    path: Path, arrays: dict[str, np.ndarray], request: dict, seconds: float
+) -> None:
+    """Write a result file (HDF5: ``arrays``, and ``request``/``seconds`` attributes) atomically."""
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        for k, v in arrays.items():
+            f.create_dataset(k, data=v)
+        f.attrs["request"] = json.dumps(request, sort_keys=True)
+        f.attrs["seconds"] = float(seconds)
 
 
 def stored_request(path: str | Path) -> dict | None:
@@ -92,44 +90,6 @@ def _done(spec: dict) -> bool:
     return Path(spec["out"]).is_file() and stored_request(spec["out"]) == _request(spec)
 
 
-def read_rows(files: list[str], indices: list[int]) -> dict[str, np.ndarray]:
-    """The stored arrays at ``indices`` of the concatenated ``files`` (only those rows read).
-
-    Returns:
-        ``images`` uint8 (N, 36, 64, 3), ``actions`` (N, 16), ``collided`` (N, 16), ``env`` (N,).
-
-    Raises:
-        ValueError: If ``indices`` are not strictly increasing or lie outside the files.
-    """
-    from ppl_ood.data.storage import open_motions, read_motions
-
-    idx = np.asarray(indices, dtype=np.int64)
-    if np.any(np.diff(idx) <= 0):
-        raise ValueError("indices: must be strictly increasing motion indices")
-    parts, start = [], 0
-    for f in files:
-        with open_motions(f) as h:
-            n = int(h["images"].shape[0])
-        local = idx[(idx >= start) & (idx < start + n)] - start
-        if len(local):
-            parts.append(read_motions(f, rows=local))
-        start += n
-    if len(idx) and (idx[0] < 0 or idx[-1] >= start):
-        raise ValueError(f"indices: must lie in [0, {start}) for these files")
-    keys = ("images", "actions", "collided", "env")
-    return {k: np.concatenate([getattr(p, k) for p in parts]) for k in keys}
-
-
-def _load(files: list[str], indices: list[int] | None = None):
-    """The motions at ``indices`` of the concatenated ``files`` as torch ``Motions``."""
-    from ppl_ood.data.loader import Motions, load_motions
-
-    if indices is None:
-        return load_motions(files)
-    r = read_rows(files, indices)
-    return Motions.from_arrays(r["images"], r["actions"], r["collided"], r["env"])
-
-
 # ----------------------------------------------------------------------------- training
 def _expected_checksums(files: list[str]) -> list[str]:
     from ppl_ood.config import sha256_file
@@ -177,48 +137,23 @@ def _drop_stale_resume(out: Path, train_config: dict) -> None:
         shutil.rmtree(resume)
 
 
-def reconstruct(vae, images, seed: int, chunk: int = 1024):
-    """One sampled VAE reconstruction x ~ p(x | z), z ~ q(z | x*) of every image (seeded).
-
-    Args:
-        vae: The trained VAE.
-        images: (N, 3, 36, 64) floats in [0, 1].
-        seed: Seed of the draws.
-        chunk: Images per pass.
-
-    Returns:
-        (N, 3, 36, 64) reconstructions, floats in [0, 1].
-    """
-    import torch
-
-    gen = torch.Generator().manual_seed(seed)
-    out = torch.empty_like(images)
-    with torch.no_grad(), torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
-        for s in range(0, images.shape[0], chunk):
-            mu, sd = vae.encode(images[s : s + chunk])
-            z = mu + sd * torch.randn_like(mu)
-            out[s : s + chunk] = vae.sample_x(z).clamp(0, 1)
-    return out
-
-
 def train_task(spec: dict) -> dict:
     """Train the VAE (``spec["kind"] == "vae"``) or a predictor family; skip if already done.
 
     Spec keys: ``kind``, ``out``, ``train_files``, ``seed``, ``epochs``, ``batch_size``, ``lr``,
-    ``patience``, ``val_fraction``, ``progress``; families also ``family``, ``members`` and
+    ``patience``, ``val_fraction``, ``plugins``, ``progress``; the VAE also ``vae_config`` (its
+    constructor options); families also ``family``, ``options`` (constructor options) and
     ``vae`` (a VAE checkpoint folder: train on its reconstructions of the images, else None).
-    The split, seeds and settings are those of ``ppl-ood train``, so a checkpoint the CLI made
-    with the same settings is accepted as this stage's output.
+    The work is :func:`ppl_ood.workflow.train_from_files`, the entry of ``ppl-ood train``, so a
+    checkpoint the CLI made with the same settings is accepted as this stage's output.
     """
-    import pyro
     import torch
 
-    from ppl_ood.checkpoint import load_vae, provenance
-    from ppl_ood.inference.svi import TrainConfig, train_family, train_vae
-    from ppl_ood.models.families import get_family
-    from ppl_ood.models.vae import VAE
+    from ppl_ood.inference.svi import TrainConfig
+    from ppl_ood.registry import load_plugins
+    from ppl_ood.workflow import build_model, train_from_files
 
+    load_plugins(spec.get("plugins", []), "plugins")
     torch.set_num_threads(1)
     cfg = TrainConfig(
         epochs=spec["epochs"],
@@ -229,34 +164,24 @@ def train_task(spec: dict) -> dict:
         progress=spec.get("progress", False),
     )
     if spec["kind"] == "vae":
-        pyro.set_rng_seed(spec["seed"])  # seeds the initial weights, as ``ppl-ood train vae``
-        model = VAE()
+        model = build_model("vae", spec["seed"], spec.get("vae_config") or {})
     else:
-        options = {"seed": spec["seed"]}
-        if spec["family"] == "bootstrap":
-            options["num_members"] = spec["members"]
-        model = get_family(spec["family"], **options)
+        model = build_model(spec["family"], spec["seed"], spec.get("options") or {})
     if checkpoint_matches(spec, model.config(), cfg.to_dict()):
         return {"out": spec["out"], "skipped": True}
     t0 = time.perf_counter()
     # A finished checkpoint of other settings, or a resume state of other settings: start over.
     # (A resume state of these settings is continued: an interrupted run loses no epoch.)
     _drop_stale_resume(Path(spec["out"]), cfg.to_dict())
-    train, val = _load(spec["train_files"]).split(spec["val_fraction"], seed=spec["seed"])
-    prov = provenance(spec["train_files"])
-    if spec.get("vae"):
-        vae = load_vae(spec["vae"])
-        train.images = reconstruct(vae, train.images, seed=spec["seed"])
-        val.images = reconstruct(vae, val.images, seed=spec["seed"] + 1)
-        prov["recon_of_sha256"] = checkpoint_sha256(spec["vae"])
-    if spec["kind"] != "vae":  # the VAE's stream was seeded before its weights were drawn
-        pyro.set_rng_seed(spec["seed"])
-    if spec["kind"] == "vae":
-        rec = train_vae(model, train, val, cfg, out_dir=spec["out"], resume=True, provenance=prov)
-    else:
-        rec = train_family(
-            model, train, val, cfg, out_dir=spec["out"], workers=1, resume=True, provenance=prov
-        )
+    rec = train_from_files(
+        model,
+        spec["train_files"],
+        spec["out"],
+        cfg,
+        val_fraction=spec["val_fraction"],
+        recon_vae=spec.get("vae"),
+        resume=True,
+    )
     return {
         "out": spec["out"],
         "skipped": False,
@@ -269,58 +194,47 @@ def train_task(spec: dict) -> dict:
 def predict_task(spec: dict) -> dict:
     """Posterior-predictive time to collision for the motions ``spec["indices"]`` of ``files``.
 
-    Spec keys: ``out``, ``files``, ``indices``, ``predictor``, ``vae`` (or None), ``encoder``
-    (``none`` | ``amortized`` | ``mcmc``), ``samples``, ``ttc``, ``seed``, ``batch``; for mcmc
-    ``mcmc_chains`` and ``mcmc_warmup``. One set of S weight draws serves all motions (as
-    ``ppl-ood predict``).
+    Spec keys: ``out``, ``files``, ``indices``, ``predictor``, ``vae`` (or None), ``encoder`` (a
+    registered encoder posterior), ``encoder_options``, ``samples``, ``ttc``, ``decode``,
+    ``seed``, ``batch``, ``plugins``. The loop is
+    :func:`~ppl_ood.inference.batched.predict_motions`, as ``ppl-ood predict``.
     """
     if _done(spec):
         return {"out": spec["out"], "skipped": True}
     import torch
 
-    from ppl_ood.checkpoint import load_family, load_vae
-    from ppl_ood.inference.predictive import posterior_predictive
+    from ppl_ood.inference.batched import predict_motions
+    from ppl_ood.inference.encoders import get_encoder
+    from ppl_ood.models.io import load_family, load_vae
+    from ppl_ood.registry import load_plugins
+    from ppl_ood.workflow import load_rows
 
+    load_plugins(spec.get("plugins", []), "plugins")
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     fam = load_family(spec["predictor"])
-    vae = load_vae(spec["vae"]) if spec["encoder"] != "none" else None
-    m = _load(spec["files"], spec["indices"])
-    torch.manual_seed(spec["seed"])
-    with torch.no_grad():
-        draws = fam.sample_weight_draws(spec["samples"])  # (S, P)
-    cols: dict[str, list] = {k: [] for k in ("ttc_mean", "ttc_std", "mean_probs")}
-    diag: dict[str, list] = {"r_hat": [], "ess": [], "divergences": []}
-    batch = spec["batch"]
-    for k, s in enumerate(range(0, len(m), batch)):
-        mcmc_kwargs = None
-        if spec["encoder"] == "mcmc":
-            mcmc_kwargs = {"warmup_steps": spec["mcmc_warmup"], "num_chains": spec["mcmc_chains"]}
-        res = posterior_predictive(
-            vae,
-            fam,
-            m.images[s : s + batch],
-            m.actions[s : s + batch],
-            encoder=spec["encoder"],
-            num_samples=spec["samples"],
-            ttc=spec["ttc"],
-            seed=spec["seed"] + k,
-            weight_draws=draws,
-            mcmc_kwargs=mcmc_kwargs,
-        )
-        cols["ttc_mean"].append(res.ttc_mean.numpy())
-        cols["ttc_std"].append(res.ttc_std.numpy())
-        cols["mean_probs"].append(res.mean_probs.numpy())
-        if res.mcmc is not None:
-            diag["r_hat"].append(res.mcmc.r_hat.numpy())
-            diag["ess"].append(res.mcmc.ess.numpy())
-            diag["divergences"].append(res.mcmc.divergences.numpy())
-    arrays = {k: np.concatenate(v) for k, v in cols.items()}
-    arrays |= {k: np.concatenate(v) for k, v in diag.items() if v}
+    options = spec.get("encoder_options") or {}
+    needs_vae = get_encoder(spec["encoder"], "encoder", **options).needs_vae
+    vae = load_vae(spec["vae"]) if needs_vae else None
+    m = load_rows(spec["files"], spec["indices"])
+    pred = predict_motions(
+        vae,
+        fam,
+        m.images,
+        m.actions,
+        encoder=spec["encoder"],
+        num_samples=spec["samples"],
+        ttc=spec["ttc"],
+        seed=spec["seed"],
+        batch=spec["batch"],
+        decode=spec.get("decode", "sample"),
+        encoder_options=options,
+    )
+    arrays = pred.arrays()
     arrays["index"] = np.asarray(spec["indices"], dtype=np.int64)
     arrays["collided"] = m.collided.numpy().astype(np.uint8)
     seconds = time.perf_counter() - t0
-    _write_h5(Path(spec["out"]), arrays, _request(spec), seconds)
+    write_result(Path(spec["out"]), arrays, _request(spec), seconds)
     return {"out": spec["out"], "skipped": False, "seconds": seconds}
 
 
@@ -333,19 +247,22 @@ def nll_task(spec: dict) -> dict:
         return {"out": spec["out"], "skipped": True}
     import torch
 
-    from ppl_ood.checkpoint import load_vae
+    from ppl_ood.models.io import load_vae
+    from ppl_ood.registry import load_plugins
+    from ppl_ood.workflow import load_rows
 
+    load_plugins(spec.get("plugins", []), "plugins")
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     vae = load_vae(spec["vae"])
-    m = _load(spec["files"], spec["indices"])
+    m = load_rows(spec["files"], spec["indices"])
     with torch.no_grad(), torch.random.fork_rng(devices=[]):
         torch.manual_seed(spec["seed"])
         nll = vae.nll(m.images, num_samples=spec["nll_samples"]).numpy()  # (N,)
     arrays: dict[str, Any] = {"index": np.asarray(spec["indices"], dtype=np.int64), "nll": nll}
     arrays["collided"] = m.collided.numpy().astype(np.uint8)
     seconds = time.perf_counter() - t0
-    _write_h5(Path(spec["out"]), arrays, _request(spec), seconds)
+    write_result(Path(spec["out"]), arrays, _request(spec), seconds)
     return {"out": spec["out"], "skipped": False, "seconds": seconds}
 
 

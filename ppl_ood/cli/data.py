@@ -19,6 +19,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from ppl_ood.cli.common import add_scenarios_dir, extra_dirs
+
 ALL = "all"
 CHANGED_NAMES = {"config_sha256": "the environment config", "code_sha256": "the simulator code"}
 
@@ -31,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="List every scenario (built-in, from --scenarios-dir and from "
         "$PPL_OOD_SCENARIOS) with its environments and their one-line descriptions.",
     )
-    _add_scenarios_dir(p)
+    add_scenarios_dir(p)
     p.set_defaults(handler=_scenarios)
 
     p = sub.add_parser(
@@ -68,7 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="delete the shard folders after assembly (no --resume afterwards)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    _add_scenarios_dir(p)
+    add_scenarios_dir(p)
     p.set_defaults(handler=_generate)
 
     p = sub.add_parser(
@@ -87,31 +89,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_show)
 
 
-def _add_scenarios_dir(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--scenarios-dir",
-        type=Path,
-        action="append",
-        default=None,
-        metavar="DIR",
-        help="extra folder of scenario *.toml files (repeatable; also $PPL_OOD_SCENARIOS)",
-    )
-
-
-def _extra_dirs(args: argparse.Namespace) -> list[Path] | None:
-    dirs = args.scenarios_dir
-    for d in dirs or []:
-        if not d.is_dir():
-            raise FileNotFoundError(
-                f"--scenarios-dir: {d} is not a folder; pass a folder of scenario *.toml files"
-            )
-    return dirs
-
-
 def _scenarios(args: argparse.Namespace) -> int:
     from ppl_ood.sim.scenarios import BUILTIN_DIR, describe_scenarios
 
-    table = describe_scenarios(extra_dirs=_extra_dirs(args))
+    table = describe_scenarios(extra_dirs=extra_dirs(args))
     for scenario, info in table.items():
         user = Path(info["source"]).parent != BUILTIN_DIR
         where = f"  [{info['source']}]" if user else ""
@@ -165,7 +146,7 @@ def _generate(args: argparse.Namespace) -> int:
     check_positive(args.workers, "--workers")
     check_positive(args.shard_size, "--shard-size")
     check_seed(args.seed)
-    specs = resolve_specs(args.scenario, args.env, extra_dirs=_extra_dirs(args))
+    specs = resolve_specs(args.scenario, args.env, extra_dirs=extra_dirs(args))
     check_writable(args.out)
     jobs = [(spec, args.out / spec.scenario / f"{spec.name}.h5") for spec in specs]
     for _, out in jobs:

@@ -1,6 +1,6 @@
 """The report of a run folder: metrics, Table-I tables and the paper's figures.
 
-Reads only the files the stages wrote (:mod:`ppl_ood.experiment_run`), so it can be rerun on any
+Reads only the files the stages wrote (:mod:`ppl_ood.experiment.run`), so it can be rerun on any
 finished or partial run. Writes ``metrics.json``, ``metrics.csv``, ``table.md`` and
 ``figures/*.png``.
 
@@ -16,8 +16,12 @@ finished or partial run. Writes ``metrics.json``, ``metrics.csv``, ``table.md`` 
 - ``Deterministic + NLL``: both rules ORed. The thresholds are the envelope of the sweep on the
   ``train`` set (held-out motions of the training environments), applied unchanged to each test
   set (choosing them on the test set would tune on the data reported).
-- ``<Family> + VAE (MCMC)``: the encoder posterior sampled by HMC, on the first ``mcmc_motions``
-  motions of the set only, beside the amortized row on the same motions.
+- ``<Family> + VAE (<ENCODER>)``: any other encoder posterior (``mcmc``: HMC); when its
+  ``[encoders.<name>]`` table sets ``motions``, on the first that many motions of each set only,
+  reported under the table beside the amortized row on the same motions.
+
+Every row's rule is :meth:`Row.rule <ppl_ood.experiment.layout.Row.rule>` (a registered rule);
+rows are :class:`~ppl_ood.experiment.layout.Row` values, never parsed from strings.
 """
 
 from __future__ import annotations
@@ -29,52 +33,31 @@ import time
 
 import numpy as np
 
-from ppl_ood.evaluate import (
-    AUTONOMY_LEVELS,
-    Curve,
-    averted_table,
-    evaluate_at,
-    sweep,
-    table_markdown,
+from ppl_ood.evaluation.curves import AUTONOMY_LEVELS, Curve
+from ppl_ood.evaluation.metrics import (
+    aupr,
+    auroc,
+    brier_score,
+    crashed_within_2s,
+    expected_calibration_error,
 )
-from ppl_ood.experiment import TRAIN_SET
-from ppl_ood.experiment_run import MCMC_SUFFIX, NLL_ROW, RECON_SUFFIX, VAE_SUFFIX, Run
-from ppl_ood.metrics import aupr, auroc, brier_score, crashed_within_2s, expected_calibration_error
-from ppl_ood.sim.car import CRASH_STEP_2S
-
-DISPLAY = {
-    "deterministic": "Deterministic",
-    "bootstrap": "Bootstrap",
-    "concrete_dropout": "Concrete dropout",
-    "bbb": "BBB",
-}
-DET_NLL = "deterministic+nll"
+from ppl_ood.evaluation.rules import evaluate_at, get_rule, sweep
+from ppl_ood.evaluation.tables import averted_table, table_markdown
+from ppl_ood.experiment.config import TRAIN_SET
+from ppl_ood.experiment.layout import DET_NLL, NLL_ROW, Row, display_name
+from ppl_ood.experiment.run import Run
+from ppl_ood.task import CRASH_STEP_2S
 
 
-def display_name(row: str) -> str:
-    """A row id (``bbb+vae``, ``deterministic-recon+vae``, ``nll``) as a table label."""
-    if row == NLL_ROW:
-        return "NLL"
-    if row == DET_NLL:
-        return "Deterministic + NLL"
-    mcmc = row.endswith(MCMC_SUFFIX)
-    base = row.removesuffix(MCMC_SUFFIX).removesuffix(VAE_SUFFIX)
-    recon = base.endswith(RECON_SUFFIX)
-    base = base.removesuffix(RECON_SUFFIX)
-    name = DISPLAY.get(base, base)
-    if recon:
-        name += " (recon-trained)"
-    if mcmc:
-        return name + " + VAE (MCMC)"
-    return name + (" + VAE" if row.endswith(VAE_SUFFIX) else "")
+def row_rules(run: Run) -> dict[str, str]:
+    """The decision rule of every row key (``nll`` included)."""
+    out = {k: row.rule(run.cfg.family_options) for k, row in run.row_map().items()}
+    return out | {NLL_ROW: "nll"}
 
 
-def _curve(row: str, r: dict) -> Curve:
-    if row == NLL_ROW:
-        return sweep("nll", r["collided"], nll=r["nll"])
-    if row == "deterministic":
-        return sweep("deterministic", r["collided"], ttc_mean=r["ttc_mean"])
-    return sweep("uncertainty", r["collided"], ttc_mean=r["ttc_mean"], ttc_std=r["ttc_std"])
+def _curve(row: str, r: dict, rules: dict[str, str]) -> Curve:
+    rule = get_rule(rules[row])
+    return rule.sweep(r["collided"], **{k: r[k] for k in rule.consumes})
 
 
 def _scores(row: str, r: dict) -> dict:
@@ -98,10 +81,10 @@ def _scores(row: str, r: dict) -> dict:
 
 
 def _load_all(run: Run, seed: int, eval_set: str) -> dict[str, dict]:
-    from ppl_ood.experiment_tasks import read_result
+    from ppl_ood.experiment.tasks import read_result
 
     rows = {}
-    for row in [*run.rows(), NLL_ROW]:
+    for row in [*(r.key for r in run.rows()), NLL_ROW]:
         path = run.prediction(seed, eval_set, row)
         if path.is_file():
             rows[row] = read_result(path)
@@ -136,10 +119,12 @@ def _aligned(a: dict, b: dict) -> tuple[dict, dict]:
 N_BOOT_MOTIONS = 200
 
 
-def _curve_of(row: str, rows: dict[str, dict], betas: np.ndarray | None) -> Curve | None:
+def _curve_of(
+    row: str, rows: dict[str, dict], betas: np.ndarray | None, rules: dict[str, str]
+) -> Curve | None:
     """The curve of a row from the loaded files (``deterministic+nll`` from two of them)."""
     if row != DET_NLL:
-        return _curve(row, rows[row]) if row in rows else None
+        return _curve(row, rows[row], rules) if row in rows else None
     if betas is None or "deterministic" not in rows or NLL_ROW not in rows:
         return None
     d, n = _aligned(rows["deterministic"], rows[NLL_ROW])
@@ -160,6 +145,7 @@ def motion_intervals(
     row: str,
     rows: dict[str, dict],
     betas: np.ndarray | None,
+    rules: dict[str, str],
     seed: int = 0,
     n_boot: int = N_BOOT_MOTIONS,
     level: float = 0.95,
@@ -176,7 +162,7 @@ def motion_intervals(
     for _ in range(n_boot):
         sub = _resample(rows, rng.integers(0, n, n))
         try:
-            cv = _curve_of(row, sub, betas)
+            cv = _curve_of(row, sub, betas, rules)
         except ValueError:
             continue
         if cv is not None and _covers([cv]):
@@ -192,6 +178,7 @@ def evaluate_run(run: Run) -> dict:
     """Curves, tables and scores of every set, row and seed of a run."""
     c = run.cfg
     seeds = run.all_seeds()
+    rules, names = row_rules(run), run.row_map()
     betas = {s: _det_nll_betas(run, s) for s in seeds}
     sets: dict[str, dict] = {}
     for eval_set in c.eval_sets:
@@ -203,21 +190,22 @@ def evaluate_run(run: Run) -> dict:
             loaded[s] = rows = _load_all(run, s, eval_set)
             for row in [*rows, DET_NLL]:
                 try:
-                    cv = _curve_of(row, rows, betas[s])
+                    cv = _curve_of(row, rows, betas[s], rules)
                 except ValueError as e:  # e.g. no crash within 2 s among these motions
-                    problems.append(f"seed {s}, {display_name(row)}: {e}")
+                    problems.append(f"seed {s}, {display_name(row, names)}: {e}")
                     continue
                 if cv is not None:
                     curves.setdefault(row, []).append(cv)
                 if row in rows:
                     scores.setdefault(row, []).append(_scores(row, rows[row]))
-        order = [r for r in [*run.rows(), NLL_ROW, DET_NLL] if r in curves]
+        order = [r for r in [*(w.key for w in run.rows()), NLL_ROW, DET_NLL] if r in curves]
         usable = {r: curves[r] for r in order if _covers(curves[r])}
-        table = averted_table({display_name(r): usable[r] for r in usable}) if usable else None
+        labels = {r: display_name(r, names) for r in usable}
+        table = averted_table({labels[r]: usable[r] for r in usable}) if usable else None
         if table is not None and len(seeds) == 1:  # no spread over seeds: say so over motions
             table["ci_over"] = "motions"
             for r, trow in zip(usable, table["rows"]):
-                ci = motion_intervals(r, loaded[seeds[0]], betas[seeds[0]])
+                ci = motion_intervals(r, loaded[seeds[0]], betas[seeds[0]], rules)
                 if ci is not None:
                     trow["low"], trow["high"] = ci
         elif table is not None:
@@ -228,14 +216,14 @@ def evaluate_run(run: Run) -> dict:
             "scores": scores,
             "problems": problems
             + [
-                f"{display_name(r)}: its curve does not span 50-90 % autonomy; left out"
+                f"{display_name(r, names)}: its curve does not span 50-90 % autonomy; left out"
                 for r in order
                 if r not in usable
             ],
         }
-        mc = _mcmc(run, seeds, eval_set)
-        if mc:
-            sets[eval_set]["mcmc"] = mc
+        sub = _subsets(run, seeds, eval_set)
+        if sub:
+            sets[eval_set]["subsets"] = sub
     return sets
 
 
@@ -244,38 +232,47 @@ def _covers(cs: list[Curve]) -> bool:
     return all(cv.autonomy[0] <= lo and cv.autonomy[-1] >= hi for cv in cs)
 
 
-def _mcmc(run: Run, seeds: list[int], eval_set: str) -> dict | None:
-    from ppl_ood.experiment_tasks import read_result
+def _subset_record(m: dict, a: dict) -> dict:
+    """Scores of a subset row beside the amortized row restricted to the same motions."""
+    keep = np.isin(a["index"], m["index"])
+    a = {
+        k: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == keep.shape else v)
+        for k, v in a.items()
+    }
+    a["seconds"] = a["seconds"] * keep.mean()
+    out = {
+        "motions": int(len(m["index"])),
+        "scores": _scores("", m),
+        "amortized_same_motions": _scores("", a),
+        "seconds_per_image": m["seconds"] / max(1, len(m["index"])),
+    }
+    if "r_hat" in m:
+        out["r_hat_median"] = float(np.median(m["r_hat"]))
+        out["r_hat_max"] = float(np.max(m["r_hat"]))
+    if "ess" in m:
+        out["ess_min"] = float(np.min(m["ess"]))
+    if "divergences" in m:
+        out["divergences"] = int(np.sum(m["divergences"]))
+    return out
 
-    fam = run.cfg.mcmc_family
-    out = {}
-    for s in seeds:
-        path = run.prediction(s, eval_set, fam + MCMC_SUFFIX)
-        amort = run.prediction(s, eval_set, fam + VAE_SUFFIX)
-        if not (path.is_file() and amort.is_file()):
-            continue
-        m, a = read_result(path), read_result(amort)
-        keep = np.isin(a["index"], m["index"])
-        a = {
-            k: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == keep.shape else v)
-            for k, v in a.items()
-        }
-        a["seconds"] = a["seconds"] * keep.mean()
-        out[f"seed_{s}"] = {
-            "motions": int(len(m["index"])),
-            "mcmc": _scores(fam + MCMC_SUFFIX, m),
-            "amortized_same_motions": _scores(fam + VAE_SUFFIX, a),
-            "r_hat_median": float(np.median(m["r_hat"])),
-            "r_hat_max": float(np.max(m["r_hat"])),
-            "ess_min": float(np.min(m["ess"])),
-            "divergences": int(np.sum(m["divergences"])),
-            "seconds_per_image": m["seconds"] / max(1, len(m["index"])),
-        }
+
+def _subsets(run: Run, seeds: list[int], eval_set: str) -> dict | None:
+    """Per subset row (an encoder evaluated on the first motions only) and seed, its record."""
+    from ppl_ood.experiment.tasks import read_result
+
+    out: dict[str, dict] = {}
+    for row in run.subset_rows():
+        amortized = Row(row.family, "amortized", row.recon)
+        for s in seeds:
+            path, amort = run.prediction(s, eval_set, row), run.prediction(s, eval_set, amortized)
+            if path.is_file() and amort.is_file():
+                rec = _subset_record(read_result(path), read_result(amort))
+                out.setdefault(row.key, {"label": row.label})[f"seed_{s}"] = rec
     return out or None
 
 
 # ----------------------------------------------------------------------------- outputs
-def _csv(sets: dict, seeds: list[int]) -> str:
+def _csv(sets: dict, seeds: list[int], names: dict[str, Row]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     lv = [f"averted@{100 * v:g}%" for v in AUTONOMY_LEVELS]
@@ -290,7 +287,7 @@ def _csv(sets: dict, seeds: list[int]) -> str:
                 w.writerow(
                     [
                         eval_set,
-                        display_name(row),
+                        display_name(row, names),
                         seeds[s],
                         *[f"{v:.4f}" for v in vals],
                         *[sc.get(k, "") for k in keys],
@@ -301,6 +298,7 @@ def _csv(sets: dict, seeds: list[int]) -> str:
 
 def _markdown(run: Run, sets: dict, wall: dict) -> str:
     c = run.cfg
+    names = run.row_map()
     lines = [f"# {c.name} ({c.preset} preset)\n", c.description + "\n"]
     lines.append(
         f"Seeds: {run.all_seeds()}; {c.motions} motions per environment; S = "
@@ -325,7 +323,7 @@ def _markdown(run: Run, sets: dict, wall: dict) -> str:
                 )
                 + ".\n"
             )
-        sc = {display_name(r): v[0] for r, v in d["scores"].items()}
+        sc = {display_name(r, names): v[0] for r, v in d["scores"].items()}
         lines.append("| Method | AUROC (2 s) | AUPR (2 s) | Brier | ECE | mean TTC std (s) |")
         lines.append("|:--|--:|--:|--:|--:|--:|")
         for name, v in sc.items():
@@ -339,18 +337,28 @@ def _markdown(run: Run, sets: dict, wall: dict) -> str:
             )
         lines.append("")
         lines += [f"Note: {p}" for p in d.get("problems", [])]
-        for s, m in (d.get("mcmc") or {}).items():
-            am = m["amortized_same_motions"]
-            lines.append(
-                f"MCMC encoder ({s}, first {m['motions']} motions): AUROC "
-                f"{m['mcmc'].get('auroc_2s', float('nan')):.3f} vs amortized "
-                f"{am.get('auroc_2s', float('nan')):.3f}; mean TTC std "
-                f"{m['mcmc']['ttc_std_mean']:.3f} vs {am['ttc_std_mean']:.3f} s; "
-                f"R-hat median {m['r_hat_median']:.2f} (max {m['r_hat_max']:.2f}), "
-                f"{m['divergences']} divergences, {m['seconds_per_image']:.1f} s per image.\n"
-            )
+        for sub in (d.get("subsets") or {}).values():
+            for s, m in sub.items():
+                if s == "label":
+                    continue
+                lines.append(_subset_line(sub["label"], s, m))
     lines.append("Wall time per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in wall.items()))
     return "\n".join(lines) + "\n"
+
+
+def _subset_line(label: str, seed: str, m: dict) -> str:
+    sc, am = m["scores"], m["amortized_same_motions"]
+    text = (
+        f"{label} ({seed}, first {m['motions']} motions): AUROC "
+        f"{sc.get('auroc_2s', float('nan')):.3f} vs amortized "
+        f"{am.get('auroc_2s', float('nan')):.3f}; mean TTC std "
+        f"{sc['ttc_std_mean']:.3f} vs {am['ttc_std_mean']:.3f} s; "
+    )
+    if "r_hat_median" in m:
+        text += f"R-hat median {m['r_hat_median']:.2f} (max {m['r_hat_max']:.2f}), "
+    if "divergences" in m:
+        text += f"{m['divergences']} divergences, "
+    return text + f"{m['seconds_per_image']:.1f} s per image.\n"
 
 
 def training_seconds(run: Run) -> dict[str, float]:
@@ -359,7 +367,8 @@ def training_seconds(run: Run) -> dict[str, float]:
 
     out = {}
     for s in run.all_seeds():
-        models = ["vae", *run.cfg.families, *(f + RECON_SUFFIX for f in run.cfg.recon_families)]
+        recon = [Row(f, "amortized", recon=True).model for f in run.cfg.recon_families]
+        models = ["vae", *run.cfg.families, *recon]
         for m in models:
             try:
                 rec = read_metadata(run.checkpoint(s, m)).get("record") or {}
@@ -372,14 +381,14 @@ def training_seconds(run: Run) -> dict[str, float]:
 
 def write_report(run: Run) -> dict:
     """Evaluate the run and write ``metrics.json``, ``metrics.csv``, ``table.md`` and figures."""
-    from ppl_ood.experiment_figures import write_figures
-    from ppl_ood.experiment_run import _atomic_json
+    from ppl_ood.atomic import write_json_atomic, write_text_atomic
+    from ppl_ood.experiment.figures import write_figures
 
     t0 = time.perf_counter()
     sets = evaluate_run(run)
     training = training_seconds(run)
     figures = write_figures(run, sets)
-    run._time("report", time.perf_counter() - t0)
+    run.record_time("report", time.perf_counter() - t0)
     wall = run.timings()
     report = {
         "experiment": run.cfg.to_dict(),
@@ -389,12 +398,13 @@ def write_report(run: Run) -> dict:
         "sets": sets,
         "figures": figures,
     }
-    _atomic_json(run.root / "metrics.json", report)
-    (run.root / "metrics.csv").write_text(_csv(sets, run.all_seeds()))
-    (run.root / "table.md").write_text(
+    write_json_atomic(run.root / "metrics.json", report)
+    write_text_atomic(run.root / "metrics.csv", _csv(sets, run.all_seeds(), run.row_map()))
+    write_text_atomic(
+        run.root / "table.md",
         _markdown(run, sets, report["wall_seconds"])
         + "Training time recorded in each checkpoint (s; also when trained by `ppl-ood train`): "
         + ", ".join(f"{k} {v:.0f}" for k, v in training.items())
-        + "\n"
+        + "\n",
     )
     return json.loads(json.dumps(report))

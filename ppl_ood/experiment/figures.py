@@ -18,14 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ppl_ood.evaluate import Curve
-from ppl_ood.experiment import TRAIN_SET
-from ppl_ood.experiment_run import NLL_ROW, Run
+from ppl_ood.evaluation.curves import Curve
+from ppl_ood.experiment.config import TRAIN_SET
+from ppl_ood.experiment.layout import NLL_ROW, display_name
+from ppl_ood.experiment.run import Run
 
 
 def read_images(files: list[str], indices: list[int]) -> np.ndarray:
     """uint8 (N, 36, 64, 3) images at (increasing) ``indices`` of the concatenated ``files``."""
-    from ppl_ood.experiment_tasks import read_rows
+    from ppl_ood.workflow import read_rows
 
     return read_rows(files, sorted(indices))["images"]
 
@@ -34,8 +35,8 @@ def _reconstructions(run: Run, vae) -> np.ndarray:
     """Figs. 3/7 panel: ``recon_images`` training and test images, two samples each."""
     import torch
 
+    from ppl_ood.figures.plots import reconstructions_figure
     from ppl_ood.inference.predictive import images_from_uint8
-    from ppl_ood.plots import reconstructions_figure
 
     k = run.cfg.recon_images
     groups = [(TRAIN_SET, run.eval_indices(TRAIN_SET, 0))]
@@ -66,12 +67,12 @@ def _latents(run: Run, vae):
     import torch
 
     from ppl_ood.data.loader import split_indices
+    from ppl_ood.figures.plots import latent_map_figure
     from ppl_ood.inference.predictive import images_from_uint8
-    from ppl_ood.plots import latent_map_figure
 
     c = run.cfg
     files, held_out = run.eval_indices(TRAIN_SET, 0)
-    from ppl_ood.experiment_run import _num_motions
+    from ppl_ood.experiment.run import _num_motions
 
     n = sum(_num_motions(Path(f)) for f in files)
     fit_idx, _ = split_indices(n, c.val_fraction, 0)
@@ -93,8 +94,8 @@ def _latents(run: Run, vae):
 
 
 def _drives(run: Run):
-    from ppl_ood.experiment_tasks import read_result
-    from ppl_ood.plots import Drive, drive_uncertainty_panels
+    from ppl_ood.experiment.tasks import read_result
+    from ppl_ood.figures.plots import Drive, drive_uncertainty_panels
 
     drives = []
     for which, label in (("vae", "with VAE"), ("none", "without VAE")):
@@ -118,10 +119,9 @@ def _drives(run: Run):
 
 def write_figures(run: Run, sets: dict) -> dict[str, str]:
     """Write every figure the run's files allow; return figure name -> path."""
-    from ppl_ood.checkpoint import load_vae
-    from ppl_ood.experiment_report import display_name
-    from ppl_ood.experiment_tasks import read_result
-    from ppl_ood.plots import curves_figure, nll_histogram_figure, save_figure
+    from ppl_ood.experiment.tasks import read_result
+    from ppl_ood.figures.plots import curves_figure, nll_histogram_figure, save_figure
+    from ppl_ood.models.io import load_vae
 
     out_dir = run.root / "figures"
     written: dict[str, str] = {}
@@ -130,7 +130,10 @@ def write_figures(run: Run, sets: dict) -> dict[str, str]:
         written[name] = str(save_figure(fig, out_dir / f"{name}.png"))
 
     for eval_set, d in sets.items():
-        curves = {display_name(r): Curve.from_dict(cds[0]) for r, cds in d["curves"].items()}
+        names = run.row_map()
+        curves = {
+            display_name(r, names): Curve.from_dict(cds[0]) for r, cds in d["curves"].items()
+        }
         if curves:
             save(f"curves_{eval_set}", curves_figure(curves, title=f"{run.cfg.name}: {eval_set}"))
     nll = {}

@@ -20,9 +20,7 @@ function                               paper
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
@@ -35,8 +33,9 @@ from matplotlib.collections import LineCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
+from ppl_ood.atomic import atomic_path
 from ppl_ood.config import choose
-from ppl_ood.embed import EmbedMethod, embed
+from ppl_ood.figures.embed import EmbedMethod, embed
 
 #: Dots per inch of saved figures.
 DPI = 120
@@ -74,16 +73,8 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = DPI) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise ValueError(f"path: {str(path)!r} must end in .png (figures are written as PNG)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=dpi)
     return path
 
 
@@ -150,7 +141,7 @@ def curves_figure(
     1 - autonomy) is a thin dotted diagonal; the autonomy levels of Table I are shaded.
 
     Args:
-        curves: Method name -> :class:`ppl_ood.evaluate.Curve` (anything with ``.autonomy``
+        curves: Method name -> :class:`ppl_ood.evaluation.curves.Curve` (anything with ``.autonomy``
             (K,), ``.averted`` (K,) and ``.rule``, or its ``to_dict()``).
         with_vae: Method name -> whether it uses the VAE; None to read it from the name
             (a ``vae`` token: ``"BBB + VAE"``, ``"bbb_vae"``).
@@ -390,7 +381,7 @@ def latent_map_figure(
     Args:
         latents_by_group: Group name (e.g. ``"train"``, ``"in-distribution"``, ``"OOD"``) ->
             (n, S, D) latent samples, S per image (10 in the paper), or (n, D).
-        method: :class:`~ppl_ood.embed.EmbedMethod` (``"tsne"`` or ``"pca"``).
+        method: :class:`~ppl_ood.figures.embed.EmbedMethod` (``"tsne"`` or ``"pca"``).
         reference: The group the differences are taken against; None for the first.
         max_points: At most this many samples are embedded in all (t-SNE is O(n^2)); each
             group is subsampled in proportion, whole images first (seeded).
@@ -398,7 +389,7 @@ def latent_map_figure(
             ``clip(sqrt(samples) / 2, 10, 50)``.
         seed: Seed of the subsampling and of the embedding.
         title: Figure title.
-        **embed_options: Passed to :func:`ppl_ood.embed.embed` (e.g. ``perplexity``,
+        **embed_options: Passed to :func:`ppl_ood.figures.embed.embed` (e.g. ``perplexity``,
             ``n_iter``); t-SNE's perplexity defaults to ``min(30, (samples - 2) / 3)`` so
             that small runs work.
 

@@ -1,10 +1,10 @@
 """Sub-command ``ppl-ood reproduce``: one of the paper's experiments end to end.
 
 ``ppl-ood reproduce EXPERIMENT --preset quick|paper [--seeds N] --out DIR [--workers W]
-[--no-progress]`` generates the data, trains the VAE and every family, predicts, evaluates and
-writes the run folder (see :mod:`ppl_ood.experiment`), then prints ``DIR/table.md``. Rerunning the
-same command resumes: finished stages are skipped. ``EXPERIMENT`` is a builtin name (``ppl-ood
-reproduce --list``) or a ``.toml`` path.
+[--scenarios-dir DIR ...] [--plugin MODULE ...] [--no-progress]`` generates the data, trains the VAE
+and every family, predicts, evaluates and writes the run folder (see :mod:`ppl_ood.experiment`),
+then prints ``DIR/table.md``. Rerunning the same command resumes: finished stages are skipped.
+``EXPERIMENT`` is a builtin name (``ppl-ood reproduce --list``) or a ``.toml`` path.
 """
 
 from __future__ import annotations
@@ -13,6 +13,8 @@ import argparse
 import sys
 import time
 from pathlib import Path
+
+from ppl_ood.cli.common import add_scenarios_dir
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--list", action="store_true", help="list the builtin experiments and exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_scenarios_dir(p)
     p.set_defaults(handler=_reproduce)
 
 
@@ -43,7 +46,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         return 0
     if args.experiment is None or args.out is None:
         raise ValueError("reproduce: pass EXPERIMENT and --out DIR (or --list)")
-    cfg = load_experiment(args.experiment, args.preset)
+    cfg = load_experiment(args.experiment, args.preset, scenarios_dirs=args.scenarios_dir)
     t0 = time.perf_counter()
     reproduce(cfg, args.out, seeds=args.seeds, workers=args.workers, progress=not args.no_progress)
     print((args.out / "table.md").read_text())

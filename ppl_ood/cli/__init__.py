@@ -1,7 +1,8 @@
 """The ``ppl-ood`` command.
 
-Each area registers its own sub-commands (``ppl_ood.cli_data`` for the simulator and datasets,
-``ppl_ood.cli_models`` for training and prediction); this module only builds the parser and
+Each area registers its own sub-commands (``ppl_ood.cli.data`` for the simulator and datasets,
+``ppl_ood.cli.models`` for training and prediction, ``ppl_ood.cli.experiment`` for ``reproduce``);
+this module only builds the parser, imports the ``--plugin`` modules (any command, any position) and
 turns expected errors into a one-line message and exit status 2. Heavy imports (torch, pyro,
 pybullet) happen inside the handlers, so ``ppl-ood --help`` stays fast.
 """
@@ -12,7 +13,12 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from ppl_ood import __version__, cli_data, cli_experiment, cli_models
+from ppl_ood import __version__
+from ppl_ood.cli import data as cli_data
+from ppl_ood.cli import experiment as cli_experiment
+from ppl_ood.cli import models as cli_models
+from ppl_ood.cli.common import add_plugin_option, plugins_of
+from ppl_ood.registry import PluginError, load_plugins
 
 
 class UserError(Exception):
@@ -31,11 +37,18 @@ def build_parser() -> argparse.ArgumentParser:
     cli_data.register(sub)
     cli_models.register(sub)
     cli_experiment.register(sub)
+    add_plugin_option(parser, top=True)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; return the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        load_plugins(plugins_of(argv))
+    except PluginError as err:
+        print(f"ppl-ood: error: {err}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -49,6 +62,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     return int(result or 0)
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -8,17 +8,9 @@ The predictor returns, for each Monte Carlo sample :math:`s` of :math:`(z, x, w)
 does not say how a time is drawn from one sample's 16 probabilities; :class:`TTCMethod` names the
 choices and :func:`time_to_collision` documents each.
 
-Every rule below declares what it consumes (STYLE 6):
-
-=======================  ==========================================================
-rule                     consumes
-=======================  ==========================================================
-:func:`time_to_collision`  per-sample cumulative probabilities ``probs`` (S, B, 16)
-:func:`intervene`          ``ttc_mean`` (B,), ``ttc_std`` (B,), ``beta``
-:func:`intervene_deterministic`  ``ttc_mean`` (B,), ``beta`` (no std: the paper's
-                           deterministic baseline, :math:`\mu - \beta_\mu < 2` s)
-:func:`intervene_nll`      ``nll`` (B,) of x* under the VAE, ``beta`` (the NLL baseline)
-=======================  ==========================================================
+:func:`time_to_collision` consumes per-sample cumulative probabilities ``probs`` (S, B, 16).
+The decision rules that read the resulting mean and spread live in
+:mod:`ppl_ood.evaluation.rules` (one home for each rule).
 """
 
 from __future__ import annotations
@@ -29,13 +21,10 @@ import torch
 from torch import Tensor
 
 from ppl_ood.config import choose
-from ppl_ood.sim.car import DT, HORIZON
+from ppl_ood.task import DT, HORIZON, THRESHOLD_S  # noqa: F401 (THRESHOLD_S re-exported)
 
 #: Censoring time: a sample that predicts no crash within the horizon counts as ``HORIZON * DT``.
 T_MAX = HORIZON * DT
-
-#: The paper's decision threshold: intervene if a crash may come within 2 s [V].
-THRESHOLD_S = 2.0
 
 
 class TTCMethod(str, Enum):
@@ -119,68 +108,3 @@ def _first_crossing(crossed: Tensor, steps: Tensor) -> Tensor:
     any_cross = crossed.any(-1)  # (...)
     first = crossed.to(torch.uint8).argmax(-1)  # (...) index of the first True (0 if none)
     return torch.where(any_cross, steps[first], torch.full_like(steps[first], T_MAX))
-
-
-def _beta_grid(beta: float | Tensor, like: Tensor) -> Tensor | float:
-    """A 1-D tensor of K betas becomes (K, 1) so that rules broadcast to (K, B)."""
-    if isinstance(beta, Tensor) and beta.dim() == 1:
-        return beta.to(like.dtype).unsqueeze(-1)  # (K, 1)
-    return beta
-
-
-def intervene(
-    ttc_mean: Tensor,
-    ttc_std: Tensor,
-    beta: float | Tensor,
-    threshold: float = THRESHOLD_S,
-) -> Tensor:
-    r"""The uncertainty-aware rule of the paper: intervene when :math:`\mu - \beta\sigma < 2` s.
-
-    Consumes the mean and standard deviation of the time to collision over the S samples.
-
-    Args:
-        ttc_mean: (B,) mean time to collision in seconds.
-        ttc_std: (B,) its standard deviation.
-        beta: A float, or a 1-D tensor of K values (a sweep).
-        threshold: Seconds; the paper uses 2 s.
-
-    Returns:
-        Boolean mask, (B,) for a float ``beta`` and (K, B) for K betas; True = ask for help.
-    """
-    b = _beta_grid(beta, ttc_mean)
-    return ttc_mean - b * ttc_std < threshold
-
-
-def intervene_deterministic(
-    ttc_mean: Tensor, beta: float | Tensor, threshold: float = THRESHOLD_S
-) -> Tensor:
-    r"""The deterministic baseline's rule: intervene when :math:`\mu - \beta_\mu < 2` s.
-
-    Consumes only the (mean) time to collision, no spread.
-
-    Args:
-        ttc_mean: (B,) time to collision in seconds.
-        beta: A float, or a 1-D tensor of K values.
-        threshold: Seconds.
-
-    Returns:
-        Boolean mask, (B,) or (K, B).
-    """
-    b = _beta_grid(beta, ttc_mean)
-    return ttc_mean - b < threshold
-
-
-def intervene_nll(nll: Tensor, beta: float | Tensor) -> Tensor:
-    r"""The NLL baseline: intervene when the VAE's NLL of x* exceeds :math:`\beta_{NLL}`.
-
-    Consumes the negative log-likelihood of each input image (nats), not the predictor.
-
-    Args:
-        nll: (B,) NLL per image.
-        beta: A float, or a 1-D tensor of K thresholds.
-
-    Returns:
-        Boolean mask, (B,) or (K, B).
-    """
-    b = _beta_grid(beta, nll)
-    return nll > b

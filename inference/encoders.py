@@ -1,0 +1,182 @@
+r"""Encoder posteriors :math:`p(z \mid x^*)`: where the VAE latent of a test image comes from.
+
+An encoder posterior is a small class registered by name
+(:func:`~ppl_ood.registry.register_encoder`);
+:func:`~ppl_ood.inference.predictive.posterior_predictive` asks it for ``z`` and shares every line
+after that (decode, predictor, time to collision). The built-ins:
+
+* ``amortized``: the VAE's recognition network :math:`q_\phi(z \mid x^*)` (the paper's method),
+  given to :class:`pyro.infer.Predictive` as a guide;
+* ``mcmc``: HMC on :math:`p(z)\,p_\theta(x^* \mid z)` started at the encoder mean
+  (:mod:`ppl_ood.inference.mcmc`), the paper's suggested mitigation [VI];
+* ``none``: no VAE; the predictor reads x* itself (the paper's "without VAE" rows).
+
+A new one subclasses :class:`EncoderPosterior` and implements :meth:`~EncoderPosterior.draw`
+returning :class:`EncoderDraws` with ``z`` of shape (S, B, D); ``options`` are its constructor
+arguments (from ``--encoder-option KEY=VALUE`` or an experiment's ``[encoders.NAME]`` table).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from torch import Tensor
+
+from ppl_ood.registry import ENCODERS, register_encoder
+
+
+@dataclass
+class EncoderDraws:
+    r"""What an encoder posterior gives the posterior predictive for B images.
+
+    Attributes:
+        z: (S, B, D) draws of :math:`z \sim p(z \mid x^*)`, or ``None`` when ``use_guide`` (the
+            amortized guide draws them inside the predictive) or without a VAE.
+        use_guide: Draw z from the VAE guide :math:`q_\phi(z \mid x^*)` inside the predictive.
+        diagnostics: Per-image arrays (B,) worth storing (``r_hat``, ``ess``, ``divergences``).
+        record: The method's own record (e.g. an :class:`~ppl_ood.inference.mcmc.MCMCResult`).
+    """
+
+    z: Tensor | None = None
+    use_guide: bool = False
+    diagnostics: dict[str, Tensor] = field(default_factory=dict)
+    record: Any = None
+
+
+class EncoderPosterior:
+    """Base class of an encoder posterior. Subclasses implement :meth:`draw`.
+
+    Class attributes:
+        name: The registered name (set by ``register_encoder``).
+        needs_vae: Whether it reads the VAE (``False`` only for ``none``).
+        stochastic: Whether its z differ between samples (decides the default decision rule).
+    """
+
+    name: ClassVar[str] = ""
+    needs_vae: ClassVar[bool] = True
+    stochastic: ClassVar[bool] = True
+
+    def __init__(self, **options: Any) -> None:
+        if options:
+            raise ValueError(
+                f"encoder {self.name!r}: unknown option(s) {sorted(options)}; it takes none"
+            )
+
+    def options(self) -> dict[str, Any]:
+        """The JSON-able options this encoder was built with (recorded in results)."""
+        return {}
+
+    def draw(self, vae: Any, images: Tensor, num_samples: int, seed: int | None) -> EncoderDraws:
+        """Draw S latents per image.
+
+        Args:
+            vae: The VAE (``None`` only when ``needs_vae`` is ``False``).
+            images: (B, 3, 36, 64) test images x* in [0, 1].
+            num_samples: S.
+            seed: The predictive's seed (``None``: the current global state).
+
+        Returns:
+            The :class:`EncoderDraws`.
+        """
+        raise NotImplementedError
+
+
+ENCODERS.bind(EncoderPosterior)
+
+
+@register_encoder("amortized")
+class AmortizedEncoder(EncoderPosterior):
+    r"""The VAE's recognition network :math:`q_\phi(z \mid x^*)` (the paper's method)."""
+
+    def draw(self, vae, images, num_samples, seed):
+        """Z is drawn by the amortized guide inside the predictive."""
+        return EncoderDraws(use_guide=True)
+
+
+@register_encoder("none")
+class NoEncoder(EncoderPosterior):
+    """No VAE: the predictor reads x* itself (prior Bayesian-network baselines)."""
+
+    needs_vae = False
+    stochastic = False
+
+    def draw(self, vae, images, num_samples, seed):
+        """No latent at all."""
+        return EncoderDraws()
+
+
+@register_encoder("mcmc")
+class MCMCEncoder(EncoderPosterior):
+    r"""HMC on :math:`p(z)\,p_\theta(x^* \mid z)` started at the encoder mean.
+
+    Options are those of :func:`~ppl_ood.inference.mcmc.mcmc_encoder_posterior` except
+    ``num_samples`` (the predictive's S): ``warmup_steps``, ``num_chains``, ``out_dir``, ...
+    """
+
+    def __init__(self, **options: Any) -> None:
+        import inspect
+
+        from ppl_ood.inference.mcmc import mcmc_encoder_posterior
+
+        valid = [
+            p
+            for p in inspect.signature(mcmc_encoder_posterior).parameters
+            if p not in ("vae", "decoder", "images", "num_samples")
+        ]
+        bad = sorted(set(options) - set(valid))
+        if "num_samples" in options:
+            raise ValueError("encoder 'mcmc': do not set num_samples; it is the predictive's S")
+        if bad:
+            raise ValueError(f"encoder 'mcmc': unknown option(s) {bad}; valid options are {valid}")
+        self._options = dict(options)
+
+    def options(self) -> dict[str, Any]:
+        """The options (``out_dir`` as a string)."""
+        return {k: str(v) if k == "out_dir" else v for k, v in self._options.items()}
+
+    def draw(self, vae, images, num_samples, seed):
+        """HMC draws, (S, B, D), with R-hat, ESS and divergences per image."""
+        from ppl_ood.inference.mcmc import mcmc_encoder_posterior
+
+        opts = dict(self._options)
+        opts.setdefault("seed", seed)
+        res = mcmc_encoder_posterior(vae, images, num_samples=num_samples, **opts)
+        return EncoderDraws(
+            z=res.samples.transpose(0, 1),  # (B, S, D) -> (S, B, D)
+            diagnostics={"r_hat": res.r_hat, "ess": res.ess, "divergences": res.divergences},
+            record=res,
+        )
+
+
+def get_encoder(
+    encoder: str | EncoderPosterior, arg: str = "encoder", **options: Any
+) -> EncoderPosterior:
+    """An encoder posterior from its registered name (with options) or an instance.
+
+    Raises:
+        UnknownNameError: For an unregistered name (the message lists the registered ones).
+        ValueError: For options the encoder does not take.
+    """
+    if isinstance(encoder, EncoderPosterior):
+        if options:
+            raise ValueError(f"{arg}: options are given with a name, not with an instance")
+        return encoder
+    cls = ENCODERS.get(encoder, arg)
+    return cls(**options)
+
+
+def repeat_z(loc: Tensor, num_samples: int) -> Tensor:
+    """(B, D) -> (S, B, D): the same latent for every sample (a helper for point encoders)."""
+    return loc.unsqueeze(0).expand(num_samples, *loc.shape).contiguous()
+
+
+__all__ = [
+    "AmortizedEncoder",
+    "EncoderDraws",
+    "EncoderPosterior",
+    "MCMCEncoder",
+    "NoEncoder",
+    "get_encoder",
+    "repeat_z",
+]

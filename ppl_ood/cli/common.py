@@ -1,0 +1,68 @@
+"""Options and checks that several sub-commands share (``--scenarios-dir``, ``--plugin``)."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+PLUGIN_HELP = (
+    "import MODULE first, so that the families, encoders, likelihoods and rules it registers "
+    "can be named (repeatable; a module file in the current folder or on PYTHONPATH)"
+)
+
+
+def add_scenarios_dir(p: argparse.ArgumentParser) -> None:
+    """Add ``--scenarios-dir DIR`` (repeatable) to ``p``."""
+    p.add_argument(
+        "--scenarios-dir",
+        type=Path,
+        action="append",
+        default=None,
+        metavar="DIR",
+        help="extra folder of scenario *.toml files (repeatable; also $PPL_OOD_SCENARIOS)",
+    )
+
+
+def extra_dirs(args: argparse.Namespace) -> list[Path] | None:
+    """The ``--scenarios-dir`` folders, each checked to be a folder."""
+    dirs = args.scenarios_dir
+    for d in dirs or []:
+        if not d.is_dir():
+            raise FileNotFoundError(
+                f"--scenarios-dir: {d} is not a folder; pass a folder of scenario *.toml files"
+            )
+    return dirs
+
+
+def add_plugin_option(parser: argparse.ArgumentParser, top: bool = False) -> None:
+    """Add ``--plugin MODULE`` to ``parser`` and to every sub-command below it.
+
+    The modules are imported by :func:`plugins_of` before the command line is parsed, so the
+    option can stand anywhere; on the sub-commands it only documents itself.
+    """
+    parser.add_argument(
+        "--plugin",
+        action="append",
+        metavar="MODULE",
+        default=[] if top else argparse.SUPPRESS,
+        help=PLUGIN_HELP,
+    )
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                add_plugin_option(sub)
+
+
+def plugins_of(argv: Sequence[str]) -> list[str]:
+    """The ``--plugin`` modules named anywhere in ``argv``."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--plugin", action="append", default=[])
+    known, _ = pre.parse_known_args(list(argv))
+    return known.plugin
+
+
+def positive(value: int | None, arg: str) -> None:
+    """Refuse a value below 1 (``None`` passes), naming the option."""
+    if value is not None and value < 1:
+        raise ValueError(f"{arg}: must be a positive integer, got {value}")

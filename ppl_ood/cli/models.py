@@ -1,0 +1,296 @@
+"""Sub-commands of ``ppl-ood`` for training and prediction.
+
+- ``ppl-ood train vae --data FILE.h5 [FILE.h5 ...] --out DIR [--epochs N --seed K --workers W
+  --likelihood L --latent-dim D --batch-size B --val-fraction F --resume]``
+- ``ppl-ood train predictor --family NAME --data FILE.h5 [...] --out DIR [--epochs N --seed K
+  --workers W --members K --option KEY=VALUE ... --batch-size B --val-fraction F --resume]``
+- ``ppl-ood predict --vae DIR --predictor DIR --encoder NAME --data FILE.h5
+  --samples S [--limit N] [--seed K] [--ttc METHOD] [--decode sample|mean] [--batch-size B]
+  [--encoder-option KEY=VALUE ...] [--mcmc-warmup W] [--mcmc-chains C] --out FILE.json``: per motion
+  the mean and standard deviation of the time to collision and the per-step mean collision
+  probabilities, plus the run's config (and, for ``mcmc``, its diagnostics; the arviz InferenceData
+  goes next to FILE.json as ``FILE.mcmc/chunk_KKK/mcmc.nc``). One set of S weight draws serves the
+  whole run (each motion's estimate is still an S-sample Monte Carlo estimate); the ``collided``
+  labels are copied into each row for evaluation.
+
+Names (family, encoder, likelihood, TTC method) are checked against their registries before any
+data is read; an unknown one exits with status 2 and lists the registered names (a plugin's
+parts are registered by ``--plugin MODULE``). ``--option`` / ``--encoder-option`` values are read
+as JSON where they parse (``5``, ``0.1``, ``true``, ``"x"``) and as strings otherwise. Heavy
+imports happen inside the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from ppl_ood.cli.common import positive
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``train vae``, ``train predictor`` and ``predict`` to ``sub``."""
+    train = sub.add_parser("train", help="train the VAE or a predictor family by SVI")
+    tsub = train.add_subparsers(dest="what", metavar="WHAT", required=True)
+
+    p = tsub.add_parser("vae", help="train the VAE on the images of motions files")
+    _common_train(p)
+    p.add_argument("--likelihood", default=None, help="pixel likelihood (default: the VAE's)")
+    p.add_argument("--latent-dim", type=int, default=32, help="latent dimensions (default 32)")
+    p.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE",
+        help="another VAE constructor option (repeatable), e.g. pixel_scale=pixel",
+    )  # fmt: skip
+    p.set_defaults(handler=_train_vae)
+
+    p = tsub.add_parser("predictor", help="train a Bayesian family of the collision predictor")
+    _common_train(p)
+    p.add_argument("--family", required=True, help="family name (e.g. deterministic, bbb)")
+    p.add_argument(
+        "--members", type=int, default=None,
+        help="ensemble members K (families with a num_members option, e.g. bootstrap)",
+    )  # fmt: skip
+    p.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE",
+        help="a family constructor option (repeatable), e.g. prior=scale_mixture",
+    )  # fmt: skip
+    p.set_defaults(handler=_train_predictor)
+
+    p = sub.add_parser(
+        "predict",
+        help="posterior-predictive time to collision for the motions of a file",
+        description="For each motion of --data: S samples of (z, x, w) -> per-step collision "
+        "probabilities -> time to collision (paper eq. our_integral); writes the mean and std "
+        "of the time and the mean probabilities per motion to --out (JSON).",
+    )
+    p.add_argument("--vae", type=Path, default=None, help="VAE checkpoint folder")
+    p.add_argument("--predictor", type=Path, required=True, help="family checkpoint folder")
+    p.add_argument("--encoder", default="amortized", help="amortized | mcmc | none | a plugin's")
+    p.add_argument(
+        "--encoder-option", action="append", default=[], metavar="KEY=VALUE",
+        help="an encoder-posterior option (repeatable), e.g. num_starts=2 for mcmc",
+    )  # fmt: skip
+    p.add_argument("--data", type=Path, required=True, help="motions file FILE.h5")
+    p.add_argument("--samples", type=int, default=100, help="Monte Carlo samples S (100)")
+    p.add_argument("--limit", type=int, default=None, help="use the first N motions only")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--ttc", default="expected", help="time-to-collision method (expected)")
+    p.add_argument("--decode", default="sample", help="x from z: sample (paper) | mean")
+    p.add_argument("--batch-size", type=int, default=64, help="motions per pass (default 64)")
+    p.add_argument("--mcmc-warmup", type=int, default=None, help="mcmc: warm-up steps (100)")
+    p.add_argument("--mcmc-chains", type=int, default=None, help="mcmc: chains per image (2)")
+    p.add_argument("--out", type=Path, required=True, help="output FILE.json")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_predict)
+
+
+def _common_train(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, nargs="+", required=True, help="motions files FILE.h5")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint folder DIR")
+    p.add_argument("--epochs", type=int, default=20, help="maximum epochs (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--batch-size", type=int, default=64, help="minibatch size (default 64)")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--patience", type=int, default=5, help="early-stopping patience (5)")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="validation share (0.1)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in DIR")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def parse_options(pairs: list[str], arg: str) -> dict:
+    """``["k=v", ...]`` -> ``{k: v}``; values parsed as JSON where they parse, else strings."""
+    out = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key.isidentifier():
+            raise ValueError(f"{arg}: expected KEY=VALUE with KEY an identifier, got {pair!r}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+def _check_files(paths: list[Path], arg: str = "--data") -> None:
+    for path in paths:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{arg}: no such file {str(path)!r}; pass a motions .h5 file")
+
+
+def _load(paths: list[Path], limit: int | None = None):
+    from ppl_ood.data.loader import load_motions
+
+    m = load_motions([str(p) for p in paths])
+    if limit is not None:
+        m = m.subset(list(range(min(limit, len(m)))))
+    return m
+
+
+def _train(args: argparse.Namespace, name: str, options: dict) -> int:
+    """Both ``train`` commands: build, then :func:`ppl_ood.workflow.train_from_files`."""
+    import torch
+
+    from ppl_ood.inference.svi import TrainConfig
+    from ppl_ood.workflow import build_model, train_from_files
+
+    for opt in ("epochs", "workers", "batch_size"):
+        positive(getattr(args, opt), "--" + opt.replace("_", "-"))
+    model = build_model(name, args.seed, options)  # an unknown name or option fails here
+    _check_files(args.data)
+    torch.set_num_threads(1)
+    cfg = TrainConfig(
+        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, patience=args.patience,
+        seed=args.seed, progress=not args.no_progress,
+    )  # fmt: skip
+    rec = train_from_files(
+        model, args.data, args.out, cfg, val_fraction=args.val_fraction, resume=args.resume,
+        workers=args.workers,
+    )  # fmt: skip
+    extra = {} if name == "vae" else {"family": model.family_name}
+    print(json.dumps({"out": str(args.out), **extra, **_brief(rec)}))
+    return 0
+
+
+def _train_vae(args: argparse.Namespace) -> int:
+    from ppl_ood.models.pixel_likelihood import get_likelihood
+
+    options = {"latent_dim": args.latent_dim, **parse_options(args.option, "--option")}
+    if args.likelihood is not None:
+        options["likelihood"] = get_likelihood(args.likelihood, "--likelihood").name
+    positive(args.latent_dim, "--latent-dim")
+    return _train(args, "vae", options)
+
+
+def _train_predictor(args: argparse.Namespace) -> int:
+    from ppl_ood.models.families import family_options
+    from ppl_ood.registry import FAMILIES
+
+    FAMILIES.get(args.family, "--family")
+    options = parse_options(args.option, "--option")
+    if args.members is not None:
+        positive(args.members, "--members")
+        if "num_members" not in family_options(args.family):
+            raise ValueError(
+                f"--members: family {args.family!r} has no num_members option (its options: "
+                f"{', '.join(family_options(args.family))})"
+            )
+        options["num_members"] = args.members
+    return _train(args, args.family, options)
+
+
+def _brief(rec) -> dict:
+    d = rec.to_dict()
+    keep = ("epochs_run", "best_epoch", "best_val_loss", "stopped_early", "seconds")
+    return {k: d.get(k) for k in keep}
+
+
+def _predict(args: argparse.Namespace) -> int:
+    from ppl_ood.config import choose
+    from ppl_ood.evaluation.ttc import TTCMethod
+    from ppl_ood.inference.encoders import get_encoder
+    from ppl_ood.models.joint import DecodeMode
+
+    options = parse_options(args.encoder_option, "--encoder-option")
+    for opt, key in (("mcmc_warmup", "warmup_steps"), ("mcmc_chains", "num_chains")):
+        value = getattr(args, opt)
+        if value is None and args.encoder == "mcmc":
+            value = {"warmup_steps": 100, "num_chains": 2}[key]
+        if value is not None:
+            if args.encoder != "mcmc":
+                raise ValueError(f"--{opt.replace('_', '-')}: only for --encoder mcmc")
+            options.setdefault(key, value)
+    encoder = get_encoder(args.encoder, "--encoder", **options)
+    ttc = choose(TTCMethod, args.ttc, "--ttc")
+    decode = choose(DecodeMode, args.decode, "--decode")
+    if args.vae is None and encoder.needs_vae:
+        raise ValueError(
+            f"--vae: required for --encoder {encoder.name}; pass the VAE checkpoint folder "
+            "(or use --encoder none)"
+        )
+    for opt in ("samples", "limit", "batch_size", "mcmc_chains"):
+        positive(getattr(args, opt), "--" + opt.replace("_", "-"))
+    _check_files([args.data])
+    for arg, path in (("--predictor", args.predictor), ("--vae", args.vae)):
+        if path is not None and not Path(path).is_dir():
+            raise FileNotFoundError(f"{arg}: no such checkpoint folder {str(path)!r}")
+
+    import torch
+
+    from ppl_ood.atomic import write_text_atomic
+    from ppl_ood.inference.batched import predict_motions
+    from ppl_ood.models.io import load_family, load_vae
+
+    torch.set_num_threads(1)
+    fam = load_family(args.predictor)
+    vae = load_vae(args.vae) if encoder.needs_vae else None
+    motions = _load([args.data], args.limit)
+    n = len(motions)
+    t0 = time.perf_counter()
+    record_dir = args.out.with_suffix(f".{encoder.name}")
+    # An encoder that writes a record (mcmc: arviz InferenceData) writes one per batch.
+    per_batch = None
+    if "out_dir" in _encoder_parameters(encoder):
+        per_batch = lambda k: {"out_dir": record_dir / f"chunk_{k:03d}"}  # noqa: E731
+    pred = predict_motions(
+        vae, fam, motions.images, motions.actions, encoder=encoder.name, num_samples=args.samples,
+        ttc=ttc.value, seed=args.seed, batch=args.batch_size, decode=decode.value,
+        encoder_options=options, batch_options=per_batch, progress=not args.no_progress,
+    )  # fmt: skip
+    rows = []
+    for i in range(n):
+        row = {
+            "index": i,
+            "ttc_mean": float(pred.ttc_mean[i]),
+            "ttc_std": float(pred.ttc_std[i]),
+            "mean_probs": pred.mean_probs[i].tolist(),
+            "collided": motions.collided[i].tolist(),
+        }
+        if pred.diagnostics:
+            row[encoder.name] = {k: float(v[i]) for k, v in pred.diagnostics.items()}
+        rows.append(row)
+    out = {
+        "config": {
+            "vae": None if vae is None else str(args.vae),
+            "predictor": str(args.predictor),
+            "family": fam.family_name,
+            "encoder": encoder.name,
+            "encoder_options": encoder.options(),
+            "samples": args.samples,
+            "ttc": ttc.value,
+            "decode": decode.value,
+            "seed": args.seed,
+            "data": str(args.data),
+            "limit": args.limit,
+            "motions": n,
+            "seconds": time.perf_counter() - t0,
+        },
+        "motions": rows,
+    }
+    records = [r.to_dict() for r in pred.records if hasattr(r, "to_dict")]
+    if records and all("r_hat_max" in r for r in records):
+        out[encoder.name] = {
+            "r_hat_max": max(r["r_hat_max"] for r in records),
+            "ess_min": min(r["ess_min"] for r in records),
+            "divergences_total": sum(r["divergences_total"] for r in records),
+            "seconds_per_image": sum(r["seconds"] for r in records) / max(1, n),
+            "config": records[0]["config"],
+            "inference_data": str(record_dir),
+        }
+    write_text_atomic(args.out, json.dumps(out, indent=1))
+    print(f"ppl-ood predict: wrote {n} motions to {args.out}", file=sys.stderr)
+    return 0
+
+
+def _encoder_parameters(encoder) -> list[str]:
+    """The options an encoder instance accepts (those of its MCMC function for ``mcmc``)."""
+    import inspect
+
+    from ppl_ood.inference.mcmc import mcmc_encoder_posterior
+
+    if encoder.name == "mcmc":
+        return list(inspect.signature(mcmc_encoder_posterior).parameters)
+    return list(inspect.signature(type(encoder).__init__).parameters)

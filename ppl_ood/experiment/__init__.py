@@ -1,0 +1,78 @@
+"""One experiment of the paper end to end: generate -> train -> predict -> evaluate -> report.
+
+The package, layer by layer (each imports only those above it in this list):
+
+- :mod:`~ppl_ood.experiment.config`: the TOML file -> a frozen :class:`ExperimentConfig`;
+- :mod:`~ppl_ood.experiment.layout`: the run folder's paths and the :class:`Row` value type;
+- :mod:`~ppl_ood.experiment.tasks`: the worker tasks (train, predict, NLL), pure functions of a
+  JSON-able spec;
+- :mod:`~ppl_ood.experiment.run`: the stages, turning the config into task specs;
+- :mod:`~ppl_ood.experiment.figures` and :mod:`~ppl_ood.experiment.report`: what a run shows;
+- the presets (``presets/*.toml``): textures, obstacles, building.
+
+:func:`reproduce` runs (or resumes) one experiment into a run folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ppl_ood.experiment.config import (
+    TRAIN_SET,
+    ExperimentConfig,
+    Preset,
+    list_experiments,
+    load_experiment,
+)
+from ppl_ood.experiment.layout import Row
+from ppl_ood.experiment.report import write_report
+from ppl_ood.experiment.run import Run
+
+
+def reproduce(
+    cfg: ExperimentConfig,
+    out: str | Path,
+    seeds: int = 1,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict:
+    """Run (or resume) the experiment into ``out`` and write its report.
+
+    Args:
+        cfg: The resolved experiment (:func:`load_experiment`).
+        out: The run folder.
+        seeds: Number of training seeds (0..seeds-1); tables show their mean and a bootstrap
+            interval over seeds when >= 2.
+        workers: Worker processes for generation, training and prediction.
+        progress: Show tqdm bars.
+
+    Returns:
+        The report (what ``metrics.json`` holds).
+
+    Raises:
+        ValueError: On bad arguments, or if ``out`` holds a run of another config.
+    """
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"seeds (--seeds): must be a positive integer, got {seeds!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers (--workers): must be a positive integer, got {workers!r}")
+    run = Run(cfg, Path(out), workers=workers, progress=progress)
+    run.write_config()
+    run.data()
+    for seed in range(seeds):
+        run.train(seed)
+        run.predict(seed)
+    run.drives()
+    return write_report(run)
+
+
+__all__ = [
+    "TRAIN_SET",
+    "ExperimentConfig",
+    "Preset",
+    "Row",
+    "Run",
+    "list_experiments",
+    "load_experiment",
+    "reproduce",
+]

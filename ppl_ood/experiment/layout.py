@@ -1,0 +1,153 @@
+"""Where every file of a run folder lives, and what a row of the results is.
+
+A leaf of the experiment package: :class:`Row` (a family, an encoder posterior, trained on
+images or on reconstructions) is the value type every stage, the report and the figures share,
+so that no module parses row names. :class:`RunLayout` knows the paths::
+
+    OUT/config.json, timings.json, metrics.json, metrics.csv, table.md, figures/*.png
+    OUT/data/<scenario>/<env>.h5
+    OUT/seed_<s>/checkpoints/<model>/            vae, <family>, <family>-recon
+    OUT/seed_<s>/predictions/<set>/<row>.h5      <row> = Row.key, nll
+    OUT/drives/<env>.h5
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from ppl_ood.atomic import write_json_atomic
+
+#: The file stem of the NLL-of-x* predictions (the NLL baseline's input).
+NLL_ROW = "nll"
+#: The Deterministic + NLL baseline (computed from the ``deterministic`` and ``nll`` files).
+DET_NLL = "deterministic+nll"
+
+#: Table labels of the built-in families (others show their registered name).
+DISPLAY = {
+    "deterministic": "Deterministic",
+    "bootstrap": "Bootstrap",
+    "concrete_dropout": "Concrete dropout",
+    "bbb": "BBB",
+}
+
+
+@dataclass(frozen=True, order=True)
+class Row:
+    """One method of the tables: a family queried through an encoder posterior.
+
+    Attributes:
+        family: Registered family name.
+        encoder: Registered encoder-posterior name (``none``: the predictor reads x*).
+        recon: The predictor was trained on VAE reconstructions of the training images.
+    """
+
+    family: str
+    encoder: str = "none"
+    recon: bool = False
+
+    @property
+    def model(self) -> str:
+        """The checkpoint folder of the predictor: ``<family>`` or ``<family>-recon``."""
+        return self.family + ("-recon" if self.recon else "")
+
+    @property
+    def key(self) -> str:
+        """The file stem: ``bbb``, ``bbb+vae``, ``deterministic-recon+vae``, ``x+vae-mcmc``."""
+        if self.encoder == "none":
+            return self.model
+        if self.encoder == "amortized":
+            return self.model + "+vae"
+        return f"{self.model}+vae-{self.encoder}"
+
+    @property
+    def label(self) -> str:
+        """The table label: ``BBB + VAE``, ``Deterministic (recon-trained) + VAE (MCMC)``."""
+        name = DISPLAY.get(self.family, self.family)
+        if self.recon:
+            name += " (recon-trained)"
+        if self.encoder == "none":
+            return name
+        if self.encoder == "amortized":
+            return name + " + VAE"
+        return f"{name} + VAE ({self.encoder.upper()})"
+
+    def rule(self, family_options: dict | None = None) -> str:
+        """The decision rule of this row (a registered rule name).
+
+        A family's ``rule`` option (``[families.<name>] rule = ...``) wins; otherwise
+        ``uncertainty`` (mu - beta * sigma < 2 s) when the family or the encoder is stochastic,
+        and ``deterministic`` (mu - beta < 2 s, the paper's Deterministic row) when neither is:
+        a point estimate fed x* directly has no spread.
+        """
+        from ppl_ood.registry import ENCODERS, FAMILIES
+
+        chosen = (family_options or {}).get(self.family, {}).get("rule")
+        if chosen:
+            return chosen
+        stochastic = FAMILIES.get(self.family).stochastic or ENCODERS.get(self.encoder).stochastic
+        return "uncertainty" if stochastic else "deterministic"
+
+
+def display_name(key: str, rows: dict[str, Row] | None = None) -> str:
+    """The table label of a row key (or of the ``nll`` / ``deterministic+nll`` baselines)."""
+    if key == NLL_ROW:
+        return "NLL"
+    if key == DET_NLL:
+        return "Deterministic + NLL"
+    if rows and key in rows:
+        return rows[key].label
+    return key
+
+
+class RunLayout:
+    """The paths of one run folder (no stage logic; see :class:`~ppl_ood.experiment.run.Run`).
+
+    Args:
+        root: The run folder.
+        scenario: The experiment's scenario (the data sub-folder).
+        train_envs: The training environments.
+    """
+
+    def __init__(self, root: Path, scenario: str, train_envs: tuple[str, ...]) -> None:
+        self.root = Path(root)
+        self.scenario, self.train_envs = scenario, tuple(train_envs)
+
+    def data_file(self, env: str) -> Path:
+        """``data/<scenario>/<env>.h5``."""
+        return self.root / "data" / self.scenario / f"{env}.h5"
+
+    def train_files(self) -> list[str]:
+        """The training environments' files."""
+        return [str(self.data_file(e)) for e in self.train_envs]
+
+    def checkpoint(self, seed: int, model: str) -> Path:
+        """``seed_<s>/checkpoints/<model>`` (``vae``, a family, or ``<family>-recon``)."""
+        return self.root / f"seed_{seed}" / "checkpoints" / model
+
+    def prediction(self, seed: int, eval_set: str, row: Row | str) -> Path:
+        """``seed_<s>/predictions/<set>/<row>.h5`` (a :class:`Row` or ``nll``)."""
+        key = row.key if isinstance(row, Row) else row
+        return self.root / f"seed_{seed}" / "predictions" / eval_set / f"{key}.h5"
+
+    def drive_file(self, env: str) -> Path:
+        """``drives/<env>.h5``: a drive and the predicted uncertainty along it."""
+        return self.root / "drives" / f"{env}.h5"
+
+    # ------------------------------------------------------------------ bookkeeping
+    def record_time(self, stage: str, seconds: float) -> None:
+        """Add ``seconds`` to ``stage`` in ``timings.json`` (summed over resumed runs)."""
+        path = self.root / "timings.json"
+        t = json.loads(path.read_text()) if path.is_file() else {}
+        t[stage] = t.get(stage, 0.0) + seconds
+        write_json_atomic(path, t)
+
+    def timings(self) -> dict:
+        """Wall seconds spent per stage so far, summed over resumed runs."""
+        path = self.root / "timings.json"
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    def all_seeds(self) -> list[int]:
+        """The seeds whose predictions are all finished (from ``config.json``)."""
+        return json.loads((self.root / "config.json").read_text())["seeds"]

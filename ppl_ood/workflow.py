@@ -1,0 +1,166 @@
+"""The jobs that ``ppl-ood train`` / ``ppl-ood predict`` and the experiments share.
+
+- :func:`build_model`: a seeded, untrained VAE or family by registered name and options;
+- :func:`train_from_files`: split motions files into training and validation motions (seeded),
+  optionally replace the images by VAE reconstructions, and train with SVI into a checkpoint;
+- :func:`load_rows`: the motions at given indices of concatenated files, as torch ``Motions``.
+
+The prediction loop itself is :func:`ppl_ood.inference.batched.predict_motions`. The CLI and the
+experiment call these same functions, so the same settings give the same checkpoint whichever
+made it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: The name :func:`build_model` takes for the VAE (every other name is a registered family).
+VAE_NAME = "vae"
+
+
+def build_model(name: str, seed: int, options: dict | None = None) -> Any:
+    """An untrained model whose initial weights follow from ``seed``.
+
+    Args:
+        name: ``"vae"`` or a registered family name.
+        seed: Seed of the initial weights (for the VAE, Pyro's global seed is set first, as
+            ``ppl-ood train vae`` always did; a family seeds its own weights).
+        options: Constructor options (``VAE(...)`` or the family's).
+
+    Raises:
+        UnknownNameError: For an unregistered family (the message lists the registered ones).
+        ValueError: For options the model does not take.
+    """
+    import pyro
+
+    opts = dict(options or {})
+    if name == VAE_NAME:
+        from ppl_ood.models.vae import VAE
+
+        pyro.set_rng_seed(seed)
+        return VAE(**opts)
+    from ppl_ood.models.families import get_family
+
+    return get_family(name, seed=seed, **opts)
+
+
+def load_rows(files: list[str], indices: list[int] | None = None):
+    """The motions at ``indices`` of the concatenated ``files`` (all if None) as ``Motions``."""
+    from ppl_ood.data.loader import Motions, load_motions
+
+    if indices is None:
+        return load_motions(files)
+    r = read_rows(files, indices)
+    return Motions.from_arrays(r["images"], r["actions"], r["collided"], r["env"])
+
+
+def read_rows(files: list[str], indices: list[int]) -> dict[str, np.ndarray]:
+    """The stored arrays at ``indices`` of the concatenated ``files`` (only those rows read).
+
+    Returns:
+        ``images`` uint8 (N, 36, 64, 3), ``actions`` (N, 16), ``collided`` (N, 16), ``env`` (N,).
+
+    Raises:
+        ValueError: If ``indices`` are not strictly increasing or lie outside the files.
+    """
+    from ppl_ood.data.storage import open_motions, read_motions
+
+    idx = np.asarray(indices, dtype=np.int64)
+    if np.any(np.diff(idx) <= 0):
+        raise ValueError("indices: must be strictly increasing motion indices")
+    parts, start = [], 0
+    for f in files:
+        with open_motions(f) as h:
+            n = int(h["images"].shape[0])
+        local = idx[(idx >= start) & (idx < start + n)] - start
+        if len(local):
+            parts.append(read_motions(f, rows=local))
+        start += n
+    if len(idx) and (idx[0] < 0 or idx[-1] >= start):
+        raise ValueError(f"indices: must lie in [0, {start}) for these files")
+    keys = ("images", "actions", "collided", "env")
+    return {k: np.concatenate([getattr(p, k) for p in parts]) for k in keys}
+
+
+def reconstruct(vae, images, seed: int, chunk: int = 1024):
+    """One sampled VAE reconstruction x ~ p(x | z), z ~ q(z | x*) of every image (seeded).
+
+    Args:
+        vae: The trained VAE.
+        images: (N, 3, 36, 64) floats in [0, 1].
+        seed: Seed of the draws.
+        chunk: Images per pass.
+
+    Returns:
+        (N, 3, 36, 64) reconstructions, floats in [0, 1].
+    """
+    import torch
+
+    gen = torch.Generator().manual_seed(seed)
+    out = torch.empty_like(images)
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
+        for s in range(0, images.shape[0], chunk):
+            mu, sd = vae.encode(images[s : s + chunk])  # (b, D) each
+            z = mu + sd * torch.randn_like(mu)
+            out[s : s + chunk] = vae.sample_x(z).clamp(0, 1)  # (b, 3, 36, 64)
+    return out
+
+
+def train_from_files(
+    model: Any,
+    files: list[str],
+    out: str | Path,
+    cfg: Any,
+    val_fraction: float = 0.1,
+    recon_vae: str | Path | None = None,
+    resume: bool = False,
+    workers: int = 1,
+) -> Any:
+    """Train ``model`` (the VAE or a family) on the motions of ``files`` into checkpoint ``out``.
+
+    The motions are split with ``cfg.seed`` (:meth:`Motions.split`); with ``recon_vae`` the
+    predictor is trained on that VAE's sampled reconstructions of the images (seeds ``cfg.seed``
+    and ``cfg.seed + 1``) and the checkpoint's provenance records the VAE's SHA-256. Families
+    reseed Pyro with ``cfg.seed`` before training (the VAE's stream was seeded before its
+    weights were drawn, by :func:`build_model`).
+
+    Args:
+        model: From :func:`build_model`.
+        files: Motions ``.h5`` files.
+        out: Checkpoint folder.
+        cfg: A :class:`~ppl_ood.inference.records.TrainConfig`.
+        val_fraction: Held-out share for early stopping.
+        recon_vae: A VAE checkpoint folder, or ``None``.
+        resume: Continue an interrupted run in ``out``.
+        workers: Processes for ensemble members.
+
+    Returns:
+        The :class:`~ppl_ood.inference.records.TrainRecord`.
+    """
+    import pyro
+
+    from ppl_ood.checkpoint import TENSOR_FILE, provenance
+    from ppl_ood.config import sha256_file
+    from ppl_ood.inference.svi import train_family, train_vae
+    from ppl_ood.models.vae import VAE
+
+    files = [str(f) for f in files]
+    train, val = load_rows(files).split(val_fraction, seed=cfg.seed)
+    prov = provenance(files)
+    if recon_vae:
+        from ppl_ood.models.io import load_vae
+
+        vae = load_vae(recon_vae)
+        train.images = reconstruct(vae, train.images, seed=cfg.seed)
+        val.images = reconstruct(vae, val.images, seed=cfg.seed + 1)
+        prov["recon_of_sha256"] = sha256_file(Path(recon_vae) / TENSOR_FILE)
+    if isinstance(model, VAE):
+        return train_vae(model, train, val, cfg, out_dir=out, resume=resume, provenance=prov)
+    pyro.set_rng_seed(cfg.seed)
+    return train_family(
+        model, train, val, cfg, out_dir=out, workers=workers, resume=resume, provenance=prov
+    )
