@@ -1,7 +1,7 @@
 r"""The SVI driver: minibatch steps, validation, early stopping and exact resume.
 
 :func:`fit_svi` steps ``pyro.infer.SVI`` over shuffled minibatches of ``N`` training rows; the
-model, guide and objective come from the object being trained (STYLE 1: the driver only steps).
+model, guide and objective come from the object being trained (the driver only steps).
 Each step minimises the minibatch estimate of the negative ELBO
 
 .. math:: -\mathcal L = \frac{N}{B}\sum_{i \in \text{batch}} -\mathbb E_q \log p(y_i \mid w)

@@ -30,7 +30,7 @@ Diagnostics are per image: rank-normalised split-chain :math:`\hat R` and bulk E
 computed on every post-warm-up draw (``draws_per_chain`` per chain; the ``num_samples`` returned
 are an even thinning of them), divergences (energy error > 1000 or
 non-finite), step size and acceptance rate. The decoder is anything with ``likelihood(z)`` that
-returns a Distribution whose batch shape is ``z.shape[:-1]`` (the VAE of CONTRACTS.md, or the
+returns a Distribution whose batch shape is ``z.shape[:-1]`` (the VAE of ppl_ood.models.vae, or the
 linear-Gaussian decoder of the tests), or such a callable itself.
 """
 

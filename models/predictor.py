@@ -1,6 +1,6 @@
 """The action-conditioned collision predictor f_w(x, A) [III-D].
 
-Architecture (DESIGN.md "Models", paper section III-D):
+Architecture (docs/architecture.md "The model", paper section III-D):
 
 * image ``(B, 3, 36, 64)`` -> conv 8x8/4 (32) -> conv 4x4/2 (64) -> conv 3x3/2 (64) ->
   conv 3x3/2 (64), ReLU after each; the paddings 2/1/1/1 keep every spatial size positive:

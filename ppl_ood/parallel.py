@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 
 def _init_worker(num_threads: int) -> None:
     # One BLAS/torch thread per worker: two processes that each spin two threads on a
-    # two-core machine are 2-4x slower than one thread each (DESIGN.md, measured facts).
+    # two-core machine are 2-4x slower than one thread each (measured on this project's machines).
     os.environ["OMP_NUM_THREADS"] = str(num_threads)
     os.environ["MKL_NUM_THREADS"] = str(num_threads)
     try:  # torch is optional here: simulator workers never import it

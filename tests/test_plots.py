@@ -9,9 +9,9 @@ import sys
 import numpy as np
 import pytest
 
+from ppl_ood import figures as plots
 from ppl_ood.config import UnknownNameError
 from ppl_ood.evaluation.rules import sweep
-from ppl_ood.figures import plots
 from ppl_ood.figures.embed import conditional_probabilities, embed, joint_probabilities, pca, tsne
 
 RNG = np.random.default_rng(0)
@@ -232,7 +232,7 @@ def test_save_figure_atomic(tmp_path):
 
 def test_no_pyplot_no_torch():
     code = (
-        "import sys, ppl_ood.figures.plots; "
+        "import sys, ppl_ood.figures; "
         "bad = [m for m in ('matplotlib.pyplot', 'torch', 'pyro', 'pybullet') if m in sys.modules];"
         "assert not bad, bad"
     )

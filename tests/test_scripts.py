@@ -1,4 +1,4 @@
-"""Every script in scripts/ runs with tiny arguments (STYLE 14), and none is left unlisted."""
+"""Every script in scripts/ runs with tiny arguments, and none is left unlisted."""
 
 from __future__ import annotations
 

@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "generate",
         help="record motions of the random controller into DIR/<scenario>/<env>.h5",
-        description="Record motions of the random controller (DESIGN.md, 'The task') into "
+        description="Record motions of the random controller (docs/architecture.md) into "
         "DIR/<scenario>/<env>.h5. Work is cut into shards of --shard-size motions, each with its "
         "own seed; shards are kept in DIR/<scenario>/<env>.shards/ so that an interrupted run "
         "continues with --resume. The same --seed and --shard-size give the same data whatever "

@@ -5,7 +5,7 @@ Shard ``i`` of environment ``"<scenario>/<env>"`` draws its randomness from
 ``SeedSequence(seed, spawn_key=(env_key,))`` (:func:`shard_spawn_keys`), so the data of a
 ``(seed, shard_size)`` pair does not depend on the number of workers, and environments with the
 same seed get independent streams. :func:`provenance_attrs` are the root attributes of every
-motions file (DESIGN.md, "Data contract").
+motions file (docs/architecture.md, "Data contract").
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def _version(dist: str) -> str:
 
 
 def provenance_attrs(spec, seed: int) -> dict[str, Any]:
-    """Root attributes shared by shard and final files (DESIGN.md, "Data contract").
+    """Root attributes shared by shard and final files (docs/architecture.md, "Data contract").
 
     Args:
         spec: The :class:`~ppl_ood.sim.scenarios.EnvSpec`.

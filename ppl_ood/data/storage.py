@@ -1,4 +1,4 @@
-"""HDF5 storage of motions: the data contract of DESIGN.md, written atomically, validated on read.
+"""HDF5 storage of motions (docs/architecture.md, data contract): atomic writes, checked reads.
 
 One file holds the motions of one environment::
 
@@ -245,6 +245,12 @@ def open_motions(path: str | Path) -> h5py.File:
         f.close()
         raise
     return f
+
+
+def num_motions(path: str | Path) -> int:
+    """The number of motions in a motions file (reads only the shape)."""
+    with open_motions(path) as f:
+        return int(f["images"].shape[0])
 
 
 def read_attrs(path: str | Path) -> dict[str, Any]:

@@ -1,6 +1,6 @@
 r"""The decision rules of the paper [V], in one open registry.
 
-**Rules.** Each rule declares what it consumes (STYLE 6) and asks for help ("intervenes") on a
+**Rules.** Each rule declares what it consumes and asks for help ("intervenes") on a
 motion when, with the paper's 2 s threshold [V]:
 
 =========================  =========================  ==========================================

@@ -30,9 +30,10 @@ report    ``metrics.json``, ``metrics.csv``, ``table.md``,  never (cheap; reads 
           ``figures/*.png``
 ========  ================================================  ===================================
 
-Every file is written atomically, so a killed run loses only the task in flight; rerunning the
-same command resumes (DESIGN "Files a run writes"). Training and prediction tasks run in worker
-processes with one torch thread each (DESIGN, measured facts), through :mod:`ppl_ood.parallel`.
+Every file is written atomically, so a killed run loses only the task in flight; rerunning the same
+command resumes (docs/architecture.md, "Files a run writes"). Training and prediction tasks run in
+worker processes with one torch thread each (two threads of a loaded 2-core machine were 2-4x
+slower), through :mod:`ppl_ood.parallel`.
 
 The seeds: the data are generated once with ``data_seed`` (one data set, as in the paper); seed
 ``s`` of ``--seeds N`` (s = 0..N-1) seeds the training/validation split, model initialisation,

@@ -35,7 +35,7 @@ def _reconstructions(run: Run, vae) -> np.ndarray:
     """Figs. 3/7 panel: ``recon_images`` training and test images, two samples each."""
     import torch
 
-    from ppl_ood.figures.plots import reconstructions_figure
+    from ppl_ood.figures import reconstructions_figure
     from ppl_ood.inference.predictive import images_from_uint8
 
     k = run.cfg.recon_images
@@ -67,14 +67,14 @@ def _latents(run: Run, vae):
     import torch
 
     from ppl_ood.data.loader import split_indices
-    from ppl_ood.figures.plots import latent_map_figure
+    from ppl_ood.figures import latent_map_figure
     from ppl_ood.inference.predictive import images_from_uint8
 
     c = run.cfg
     files, held_out = run.eval_indices(TRAIN_SET, 0)
-    from ppl_ood.experiment.run import _num_motions
+    from ppl_ood.data.storage import num_motions
 
-    n = sum(_num_motions(Path(f)) for f in files)
+    n = sum(num_motions(Path(f)) for f in files)
     fit_idx, _ = split_indices(n, c.val_fraction, 0)
     rng = np.random.default_rng(c.data_seed)
     groups = {"train (fitted)": (files, np.sort(rng.choice(fit_idx, c.latent_images, False)))}
@@ -95,7 +95,7 @@ def _latents(run: Run, vae):
 
 def _drives(run: Run):
     from ppl_ood.experiment.tasks import read_result
-    from ppl_ood.figures.plots import Drive, drive_uncertainty_panels
+    from ppl_ood.figures import Drive, drive_uncertainty_panels
 
     drives = []
     for which, label in (("vae", "with VAE"), ("none", "without VAE")):
@@ -120,7 +120,7 @@ def _drives(run: Run):
 def write_figures(run: Run, sets: dict) -> dict[str, str]:
     """Write every figure the run's files allow; return figure name -> path."""
     from ppl_ood.experiment.tasks import read_result
-    from ppl_ood.figures.plots import curves_figure, nll_histogram_figure, save_figure
+    from ppl_ood.figures import curves_figure, nll_histogram_figure, save_figure
     from ppl_ood.models.io import load_vae
 
     out_dir = run.root / "figures"

@@ -14,15 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from ppl_ood.atomic import write_json_atomic
+from ppl_ood.data.storage import num_motions
 from ppl_ood.experiment.config import TRAIN_SET, ExperimentConfig
 from ppl_ood.experiment.layout import NLL_ROW, Row, RunLayout
-
-
-def _num_motions(path: Path) -> int:
-    from ppl_ood.data.storage import open_motions
-
-    with open_motions(path) as f:
-        return int(f["images"].shape[0])
 
 
 class Run(RunLayout):
@@ -161,12 +155,12 @@ class Run(RunLayout):
         rng = np.random.default_rng([c.data_seed, sum(map(ord, eval_set))])
         if eval_set == TRAIN_SET:
             files = self.train_files()
-            n = sum(_num_motions(Path(f)) for f in files)
+            n = sum(num_motions(Path(f)) for f in files)
             _, pool = split_indices(n, c.val_fraction, seed)  # the held-out motions of seed
             k = c.train_eval_motions
         else:
             files = [str(self.data_file(eval_set))]
-            pool = np.arange(_num_motions(Path(files[0])))
+            pool = np.arange(num_motions(Path(files[0])))
             k = c.test_motions
         pick = np.sort(rng.choice(pool, size=min(k, len(pool)), replace=False))
         return files, [int(i) for i in pick]

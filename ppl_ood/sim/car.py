@@ -1,4 +1,4 @@
-r"""The car: constants of the task and the kinematic bicycle model (DESIGN.md, "The task").
+r"""The car: constants of the task and the kinematic bicycle model (docs/architecture.md).
 
 The car drives at a fixed speed ``SPEED`` and is steered once per control step of ``DT`` seconds;
 a motion is ``HORIZON`` steps. An action :math:`a \in [-1, 1]` is the steering angle

@@ -1,4 +1,4 @@
-"""Scenarios and environments as declarative TOML data (DESIGN.md, "Scenarios").
+"""Scenarios and environments as declarative TOML data (docs/data.md, "Scenarios").
 
 A scenario file (the built-ins live in ``ppl_ood/sim/scenarios/*.toml``) looks like::
 

@@ -116,7 +116,7 @@ def test_same_seed_same_arrays_whatever_workers(small, spec, tmp_path):
     rec = generate_env(spec, 24, seed=5, out_path=out, workers=2, shard_size=10, progress=False)
     assert rec["generated_shards"] == [0, 1, 2]
     _same_data(m1, read_motions(out))
-    assert rec["sha256"] == rec1["sha256"]  # the same bytes, too (DESIGN.md, data contract)
+    assert rec["sha256"] == rec1["sha256"]  # the same bytes, too (data contract)
 
 
 def _done_in_manifest(folder) -> list[int]:
