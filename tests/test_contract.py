@@ -12,9 +12,10 @@ from ppl_ood.testing import LinearGaussianDecoder, check_encoder, check_family
 
 #: Options that keep the checks small (and BBB's draws visibly apart).
 FAMILY_OPTIONS = {"bootstrap": {"num_members": 2}, "bbb": {"init_scale": 0.05}}
-ENCODER_OPTIONS = {"mcmc": {"warmup_steps": 100, "num_chains": 2, "mode_steps": 50}}
-#: Encoders that draw their own z are checked against the linear-Gaussian closed form.
-CLOSED_FORM = {"mcmc"}
+ENCODER_OPTIONS = {"mcmc": {"warmup_steps": 20, "num_chains": 2, "mode_steps": 20}}
+#: Encoders that draw their own z, checked against the linear-Gaussian closed form (slow: in CI
+#: the HMC kernel meets the same closed form in tests/inference/test_mcmc_conjugate.py).
+CLOSED_FORM = {"mcmc": {"warmup_steps": 100, "num_chains": 2, "mode_steps": 50}}
 
 
 @pytest.mark.parametrize("name", FAMILIES.names())
@@ -25,10 +26,15 @@ def test_family_contract(name):
 
 @pytest.mark.parametrize("name", ENCODERS.names())
 def test_encoder_contract(name):
-    out = check_encoder(name, closed_form=name in CLOSED_FORM, **ENCODER_OPTIONS.get(name, {}))
+    out = check_encoder(name, **ENCODER_OPTIONS.get(name, {}))
     assert out["name"] == name
-    if name in CLOSED_FORM:
-        assert out["mean_error"] < 0.15 and out["std_error"] < 0.15
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(CLOSED_FORM))
+def test_encoder_contract_closed_form(name):
+    out = check_encoder(name, closed_form=True, closed_form_samples=400, **CLOSED_FORM[name])
+    assert out["mean_error"] < 0.15 and out["std_error"] < 0.15
 
 
 def test_the_kit_fails_a_broken_family():

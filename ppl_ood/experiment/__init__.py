@@ -7,6 +7,7 @@ The package, layer by layer (each imports only those above it in this list):
 - :mod:`~ppl_ood.experiment.tasks`: the worker tasks (train, predict, NLL), pure functions of a
   JSON-able spec;
 - :mod:`~ppl_ood.experiment.run`: the stages, turning the config into task specs;
+- :mod:`~ppl_ood.experiment.evaluate`: curves, tables and scores from the stored predictions;
 - :mod:`~ppl_ood.experiment.figures` and :mod:`~ppl_ood.experiment.report`: what a run shows;
 - the presets (``presets/*.toml``): textures, obstacles, building.
 
@@ -17,14 +18,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ppl_ood.experiment.config import (
-    TRAIN_SET,
-    ExperimentConfig,
-    Preset,
-    list_experiments,
-    load_experiment,
-)
+from ppl_ood.experiment.config import TRAIN_SET, ExperimentConfig, Preset, list_experiments
 from ppl_ood.experiment.layout import Row
+from ppl_ood.experiment.load import load_experiment
 from ppl_ood.experiment.report import write_report
 from ppl_ood.experiment.run import Run
 

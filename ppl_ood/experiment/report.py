@@ -1,27 +1,8 @@
-"""The report of a run folder: metrics, Table-I tables and the paper's figures.
+"""The report of a run folder: ``metrics.json``, ``metrics.csv``, ``table.md`` and the figures.
 
-Reads only the files the stages wrote (:mod:`ppl_ood.experiment.run`), so it can be rerun on any
-finished or partial run. Writes ``metrics.json``, ``metrics.csv``, ``table.md`` and
-``figures/*.png``.
-
-**Methods** (the rows of each table), per evaluated set:
-
-- ``<Family>``: the predictor alone, x* fed directly. Rule: the deterministic family has no
-  spread, so it uses ``mu - beta < 2`` (the paper's Deterministic row); the Bayesian families use
-  ``mu - beta * sigma < 2``.
-- ``<Family> + VAE``: the paper's method, x ~ p(x | z), z ~ q(z | x*), rule ``mu - beta * sigma``.
-- ``<Family> (recon-trained) + VAE``: the same with a predictor trained on VAE reconstructions
-  (issue item 4: which input the predictor should be trained on).
-- ``NLL``: the VAE's NLL of x* above a threshold.
-- ``Deterministic + NLL``: both rules ORed. The thresholds are the envelope of the sweep on the
-  ``train`` set (held-out motions of the training environments), applied unchanged to each test
-  set (choosing them on the test set would tune on the data reported).
-- ``<Family> + VAE (<ENCODER>)``: any other encoder posterior (``mcmc``: HMC); when its
-  ``[encoders.<name>]`` table sets ``motions``, on the first that many motions of each set only,
-  reported under the table beside the amortized row on the same motions.
-
-Every row's rule is :meth:`Row.rule <ppl_ood.experiment.layout.Row.rule>` (a registered rule);
-rows are :class:`~ppl_ood.experiment.layout.Row` values, never parsed from strings.
+:func:`write_report` evaluates the run (:func:`~ppl_ood.experiment.evaluate.evaluate_run`) and
+writes the outputs; it reads only the files the stages wrote, so it can be rerun on any finished
+or partial run.
 """
 
 from __future__ import annotations
@@ -31,247 +12,14 @@ import io
 import json
 import time
 
-import numpy as np
-
 from ppl_ood.evaluation.curves import AUTONOMY_LEVELS, Curve
-from ppl_ood.evaluation.metrics import (
-    aupr,
-    auroc,
-    brier_score,
-    crashed_within_2s,
-    expected_calibration_error,
-)
-from ppl_ood.evaluation.rules import evaluate_at, get_rule, sweep
-from ppl_ood.evaluation.tables import averted_table, table_markdown
+from ppl_ood.evaluation.tables import table_markdown
 from ppl_ood.experiment.config import TRAIN_SET
-from ppl_ood.experiment.layout import DET_NLL, NLL_ROW, Row, display_name
+from ppl_ood.experiment.evaluate import N_BOOT_MOTIONS, covers, evaluate_run
+from ppl_ood.experiment.layout import Row, display_name
 from ppl_ood.experiment.run import Run
-from ppl_ood.task import CRASH_STEP_2S
 
 
-def row_rules(run: Run) -> dict[str, str]:
-    """The decision rule of every row key (``nll`` included)."""
-    out = {k: row.rule(run.cfg.family_options) for k, row in run.row_map().items()}
-    return out | {NLL_ROW: "nll"}
-
-
-def _curve(row: str, r: dict, rules: dict[str, str]) -> Curve:
-    rule = get_rule(rules[row])
-    return rule.sweep(r["collided"], **{k: r[k] for k in rule.consumes})
-
-
-def _scores(row: str, r: dict) -> dict:
-    y = crashed_within_2s(r["collided"])
-    score = r["nll"] if row == NLL_ROW else r["mean_probs"][:, CRASH_STEP_2S]
-    out = {"n_motions": int(len(y)), "n_crashes_2s": int(y.sum())}
-    if 0 < y.sum() < len(y):
-        out["auroc_2s"], out["aupr_2s"] = auroc(score, y), aupr(score, y)
-    if row != NLL_ROW:
-        brier = brier_score(r["mean_probs"], r["collided"])
-        ece = expected_calibration_error(r["mean_probs"], r["collided"])
-        out |= {
-            "brier_mean": float(brier.mean()),
-            "brier_per_step": brier.tolist(),
-            "ece_mean": float(ece.mean()),
-            "ece_per_step": ece.tolist(),
-            "ttc_std_mean": float(np.mean(r["ttc_std"])),
-            "seconds_per_motion": r["seconds"] / len(y),
-        }
-    return out
-
-
-def _load_all(run: Run, seed: int, eval_set: str) -> dict[str, dict]:
-    from ppl_ood.experiment.tasks import read_result
-
-    rows = {}
-    for row in [*(r.key for r in run.rows()), NLL_ROW]:
-        path = run.prediction(seed, eval_set, row)
-        if path.is_file():
-            rows[row] = read_result(path)
-    return rows
-
-
-def _det_nll_betas(run: Run, seed: int) -> np.ndarray | None:
-    rows = _load_all(run, seed, TRAIN_SET)
-    if "deterministic" not in rows or NLL_ROW not in rows:
-        return None
-    d, n = _aligned(rows["deterministic"], rows[NLL_ROW])
-    try:
-        curve = sweep(DET_NLL, d["collided"], ttc_mean=d["ttc_mean"], nll=n["nll"])
-    except ValueError:  # no crash among the held-out motions: no thresholds to choose
-        return None
-    # The envelope's end points have finite thresholds fitted to these NLLs; on a test set with
-    # higher NLLs they would still fire. Add the trivial rules so every test curve spans 0-1.
-    trivial = np.array([[-np.inf, np.inf], [np.inf, np.inf]])  # never / always intervene
-    return np.vstack([curve.betas, trivial])
-
-
-def _aligned(a: dict, b: dict) -> tuple[dict, dict]:
-    if not np.array_equal(a["index"], b["index"]):
-        raise ValueError(
-            "predictions: the deterministic and NLL files cover other motions; "
-            "delete the run's predictions folder and rerun"
-        )
-    return a, b
-
-
-#: Bootstrap replicates of the intervals over motions (single-seed runs).
-N_BOOT_MOTIONS = 200
-
-
-def _curve_of(
-    row: str, rows: dict[str, dict], betas: np.ndarray | None, rules: dict[str, str]
-) -> Curve | None:
-    """The curve of a row from the loaded files (``deterministic+nll`` from two of them)."""
-    if row != DET_NLL:
-        return _curve(row, rows[row], rules) if row in rows else None
-    if betas is None or "deterministic" not in rows or NLL_ROW not in rows:
-        return None
-    d, n = _aligned(rows["deterministic"], rows[NLL_ROW])
-    return evaluate_at(
-        DET_NLL, betas, d["collided"], ties="mean", ttc_mean=d["ttc_mean"], nll=n["nll"]
-    )
-
-
-def _resample(rows: dict[str, dict], idx: np.ndarray) -> dict[str, dict]:
-    out = {}
-    for row, r in rows.items():
-        m = len(r["index"])
-        out[row] = {k: v[idx] for k, v in r.items() if isinstance(v, np.ndarray) and len(v) == m}
-    return out
-
-
-def motion_intervals(
-    row: str,
-    rows: dict[str, dict],
-    betas: np.ndarray | None,
-    rules: dict[str, str],
-    seed: int = 0,
-    n_boot: int = N_BOOT_MOTIONS,
-    level: float = 0.95,
-) -> tuple[list[float], list[float]] | None:
-    """Percentile-bootstrap interval (%) of crashes averted at each level, resampling motions.
-
-    For single-seed runs: it says how much the table's numbers would move with other test
-    motions from the same environment (not with other training seeds). Replicates whose curve
-    does not cover the levels (e.g. no crash drawn) are dropped.
-    """
-    n = len(next(iter(rows.values()))["index"])
-    rng = np.random.default_rng(seed)
-    vals = []
-    for _ in range(n_boot):
-        sub = _resample(rows, rng.integers(0, n, n))
-        try:
-            cv = _curve_of(row, sub, betas, rules)
-        except ValueError:
-            continue
-        if cv is not None and _covers([cv]):
-            vals.append(100 * cv.averted_at())
-    if len(vals) < 2:
-        return None
-    a = (1 - level) / 2
-    v = np.stack(vals)
-    return np.quantile(v, a, axis=0).tolist(), np.quantile(v, 1 - a, axis=0).tolist()
-
-
-def evaluate_run(run: Run) -> dict:
-    """Curves, tables and scores of every set, row and seed of a run."""
-    c = run.cfg
-    seeds = run.all_seeds()
-    rules, names = row_rules(run), run.row_map()
-    betas = {s: _det_nll_betas(run, s) for s in seeds}
-    sets: dict[str, dict] = {}
-    for eval_set in c.eval_sets:
-        curves: dict[str, list[Curve]] = {}
-        scores: dict[str, list[dict]] = {}
-        loaded = {}
-        problems: list[str] = []
-        for s in seeds:
-            loaded[s] = rows = _load_all(run, s, eval_set)
-            for row in [*rows, DET_NLL]:
-                try:
-                    cv = _curve_of(row, rows, betas[s], rules)
-                except ValueError as e:  # e.g. no crash within 2 s among these motions
-                    problems.append(f"seed {s}, {display_name(row, names)}: {e}")
-                    continue
-                if cv is not None:
-                    curves.setdefault(row, []).append(cv)
-                if row in rows:
-                    scores.setdefault(row, []).append(_scores(row, rows[row]))
-        order = [r for r in [*(w.key for w in run.rows()), NLL_ROW, DET_NLL] if r in curves]
-        usable = {r: curves[r] for r in order if _covers(curves[r])}
-        labels = {r: display_name(r, names) for r in usable}
-        table = averted_table({labels[r]: usable[r] for r in usable}) if usable else None
-        if table is not None and len(seeds) == 1:  # no spread over seeds: say so over motions
-            table["ci_over"] = "motions"
-            for r, trow in zip(usable, table["rows"]):
-                ci = motion_intervals(r, loaded[seeds[0]], betas[seeds[0]], rules)
-                if ci is not None:
-                    trow["low"], trow["high"] = ci
-        elif table is not None:
-            table["ci_over"] = "seeds"
-        sets[eval_set] = {
-            "table": table,
-            "curves": {r: [cv.to_dict() for cv in curves[r]] for r in order},
-            "scores": scores,
-            "problems": problems
-            + [
-                f"{display_name(r, names)}: its curve does not span 50-90 % autonomy; left out"
-                for r in order
-                if r not in usable
-            ],
-        }
-        sub = _subsets(run, seeds, eval_set)
-        if sub:
-            sets[eval_set]["subsets"] = sub
-    return sets
-
-
-def _covers(cs: list[Curve]) -> bool:
-    lo, hi = min(AUTONOMY_LEVELS), max(AUTONOMY_LEVELS)
-    return all(cv.autonomy[0] <= lo and cv.autonomy[-1] >= hi for cv in cs)
-
-
-def _subset_record(m: dict, a: dict) -> dict:
-    """Scores of a subset row beside the amortized row restricted to the same motions."""
-    keep = np.isin(a["index"], m["index"])
-    a = {
-        k: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == keep.shape else v)
-        for k, v in a.items()
-    }
-    a["seconds"] = a["seconds"] * keep.mean()
-    out = {
-        "motions": int(len(m["index"])),
-        "scores": _scores("", m),
-        "amortized_same_motions": _scores("", a),
-        "seconds_per_image": m["seconds"] / max(1, len(m["index"])),
-    }
-    if "r_hat" in m:
-        out["r_hat_median"] = float(np.median(m["r_hat"]))
-        out["r_hat_max"] = float(np.max(m["r_hat"]))
-    if "ess" in m:
-        out["ess_min"] = float(np.min(m["ess"]))
-    if "divergences" in m:
-        out["divergences"] = int(np.sum(m["divergences"]))
-    return out
-
-
-def _subsets(run: Run, seeds: list[int], eval_set: str) -> dict | None:
-    """Per subset row (an encoder evaluated on the first motions only) and seed, its record."""
-    from ppl_ood.experiment.tasks import read_result
-
-    out: dict[str, dict] = {}
-    for row in run.subset_rows():
-        amortized = Row(row.family, "amortized", row.recon)
-        for s in seeds:
-            path, amort = run.prediction(s, eval_set, row), run.prediction(s, eval_set, amortized)
-            if path.is_file() and amort.is_file():
-                rec = _subset_record(read_result(path), read_result(amort))
-                out.setdefault(row.key, {"label": row.label})[f"seed_{s}"] = rec
-    return out or None
-
-
-# ----------------------------------------------------------------------------- outputs
 def _csv(sets: dict, seeds: list[int], names: dict[str, Row]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -282,7 +30,7 @@ def _csv(sets: dict, seeds: list[int], names: dict[str, Row]) -> str:
         for row, cds in d["curves"].items():
             for s, cd in enumerate(cds):
                 cv = Curve.from_dict(cd)
-                vals = cv.averted_at() * 100 if _covers([cv]) else [float("nan")] * len(lv)
+                vals = cv.averted_at() * 100 if covers([cv]) else [float("nan")] * len(lv)
                 sc = (d["scores"].get(row) or [{}] * len(cds))[s]
                 w.writerow(
                     [

@@ -1,0 +1,275 @@
+"""Loading an experiment TOML: merge the tables of a preset, check every name and option.
+
+:func:`load_experiment` resolves one preset of a file into a frozen
+:class:`~ppl_ood.experiment.config.ExperimentConfig` (the file format: the module docstring of
+:mod:`ppl_ood.experiment.config` and docs/experiments.md). Every error names the file, the preset
+and the key.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from ppl_ood.config import choose, unknown_name
+from ppl_ood.experiment.config import (
+    HEAD_KEYS,
+    SETTING_NAMES,
+    SETTINGS,
+    TABLES,
+    TRAIN_SET,
+    VAE_DEFAULTS,
+    ExperimentConfig,
+    Preset,
+    experiment_path,
+)
+
+
+def _coerce(key: str, value: Any, where: str) -> Any:
+    kind = SETTINGS[key].type
+    if "tuple" in str(kind):
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ValueError(f"{where}: key {key!r} must be a list of names, got {value!r}")
+        return tuple(value)
+    if kind in ("int", int):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"{where}: key {key!r} must be an integer >= 0, got {value!r}")
+        return value
+    if kind in ("float", float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: key {key!r} must be a number, got {value!r}")
+        return float(value)
+    if not isinstance(value, str):
+        raise ValueError(f"{where}: key {key!r} must be a string, got {value!r}")
+    return value
+
+
+def _merge_tables(doc: dict, preset_table: dict, path: Path, preset: str) -> dict[str, dict]:
+    """The ``vae``/``families``/``encoders`` tables: top level, then the preset's, key by key."""
+    out: dict[str, dict] = {}
+    for name in TABLES:
+        base = copy.deepcopy(doc.get(name, {}))
+        over = preset_table.get(name, {})
+        for where, t in ((f"{path} [{name}]", base), (f"{path} [presets.{preset}.{name}]", over)):
+            if not isinstance(t, dict):
+                raise ValueError(f"{where}: must be a table, got {t!r}")
+            if name != "vae":
+                for sub, v in t.items():
+                    if not isinstance(v, dict):
+                        raise ValueError(
+                            f"{where}: {sub!r} must be a table [{name}.{sub}], got {v!r}"
+                        )
+        if name == "vae":
+            base |= over
+        else:
+            for sub, v in over.items():
+                base.setdefault(sub, {}).update(v)
+        out[name] = base
+    return out
+
+
+def load_experiment(
+    name: str | Path,
+    preset: str = Preset.QUICK.value,
+    overrides: dict | None = None,
+    scenarios_dirs: list[str | Path] | None = None,
+) -> ExperimentConfig:
+    """Resolve one preset of an experiment config.
+
+    The experiment's ``plugins`` are imported first (the user chose them by writing them), so
+    that their families, encoders and rules can be named.
+
+    Args:
+        name: A builtin experiment name (:func:`list_experiments`) or a ``.toml`` path.
+        preset: A preset of that file (builtin files have ``quick`` and ``paper``).
+        overrides: Settings to override last (e.g. ``{"test_motions": 50}`` in tests); the keys
+            ``vae``, ``families`` and ``encoders`` take tables merged key by key.
+        scenarios_dirs: More folders of scenario files (``reproduce --scenarios-dir``), after
+            the file's own ``scenarios_dirs``.
+
+    Returns:
+        The :class:`ExperimentConfig`.
+
+    Raises:
+        ValueError: On an unknown experiment, preset, key, family, encoder, rule, option,
+            environment, TTC method, or a value of the wrong type (the message names the file
+            and the key).
+    """
+    from ppl_ood.registry import load_plugins
+
+    path = experiment_path(name)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML ({e}); fix the file") from None
+    unknown = sorted(set(doc) - {"experiment", "common", "presets", *TABLES})
+    if unknown:
+        raise ValueError(
+            f"{path}: unknown table(s) {unknown}; use [experiment], [common], [vae], "
+            "[families.*], [encoders.*], [presets.*]"
+        )
+    head = doc.get("experiment", {})
+    presets = doc.get("presets", {})
+    if preset not in presets:
+        raise unknown_name("preset", preset, sorted(presets))
+    over = dict(overrides or {})
+    preset_table = dict(presets[preset])
+    # In a preset (and in overrides) "families" / "encoders" are the list when a list and the
+    # option tables when a table (TOML cannot hold both under one key of one table).
+    preset_tables = {
+        k: preset_table.pop(k) for k in TABLES if isinstance(preset_table.get(k), dict)
+    }
+    tables = _merge_tables(doc, preset_tables, path, preset)
+    over_tables = {k: over.pop(k) for k in TABLES if isinstance(over.get(k), dict)}
+    tables = _merge_tables(tables, over_tables, Path("overrides"), preset)
+    values: dict[str, Any] = {}
+    for where, table, allowed in (
+        (f"{path} [experiment]", head, HEAD_KEYS),
+        (f"{path} [common]", doc.get("common", {}), SETTING_NAMES),
+        (f"{path} [presets.{preset}]", preset_table, SETTING_NAMES),
+        ("overrides", over, SETTING_NAMES),
+    ):
+        for key, value in table.items():
+            if key not in allowed:
+                raise ValueError(f"{where}: unknown key {key!r}; valid keys: {', '.join(allowed)}")
+            values[key] = _coerce(key, value, where)
+    missing = [n for n in (*HEAD_KEYS, *SETTING_NAMES) if n not in values and _is_required(n)]
+    if missing:
+        raise ValueError(f"{path} (preset {preset!r}): missing key(s) {missing}")
+    load_plugins(values.get("plugins", ()), f"{path} [experiment] plugins")
+    dirs = [str((path.parent / d).resolve()) for d in values.pop("scenarios_dirs", ())]
+    for d in scenarios_dirs or []:
+        if not Path(d).is_dir():
+            raise FileNotFoundError(
+                f"--scenarios-dir: {d} is not a folder; pass a folder of scenario *.toml files"
+            )
+        dirs.append(str(Path(d).resolve()))
+    values["scenarios_dirs"] = tuple(dirs)
+    vae = resolve_vae(tables["vae"], f"{path} [vae]")
+    cfg = ExperimentConfig(
+        preset=preset,
+        source=str(path),
+        vae=vae,
+        family_options=tables["families"],
+        encoder_options=tables["encoders"],
+        **values,
+    )
+    validate(cfg)
+    return cfg
+
+
+def _is_required(name: str) -> bool:
+    f = SETTINGS[name]
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+
+
+def resolve_vae(table: dict, where: str) -> dict[str, Any]:
+    """The ``[vae]`` table with :data:`VAE_DEFAULTS` filled in, each value of the right type."""
+    bad = sorted(set(table) - set(VAE_DEFAULTS))
+    if bad:
+        raise ValueError(f"{where}: unknown key(s) {bad}; valid keys: {', '.join(VAE_DEFAULTS)}")
+    out = VAE_DEFAULTS | table
+    for key, default in VAE_DEFAULTS.items():
+        v = out[key]
+        if isinstance(default, str):
+            ok = isinstance(v, str)
+            need = "a string"
+        elif isinstance(default, float):
+            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and v > 0
+            need = "a number > 0"
+            if ok:
+                out[key] = float(v)
+        else:
+            ok = not isinstance(v, bool) and isinstance(v, int) and v >= 1
+            need = "an integer >= 1"
+        if not ok:
+            raise ValueError(f"{where}: key {key!r} must be {need}, got {v!r}")
+    return out
+
+
+def validate_parts(cfg: ExperimentConfig, where: str) -> None:
+    """Every named family, encoder, rule, likelihood and option is registered and accepted."""
+    from ppl_ood.evaluation.ttc import TTCMethod
+    from ppl_ood.inference.encoders import get_encoder
+    from ppl_ood.models.families import family_options
+    from ppl_ood.models.joint import DecodeMode
+    from ppl_ood.models.pixel_likelihood import PixelScale, get_likelihood
+    from ppl_ood.registry import ENCODERS, FAMILIES, RULES
+
+    for fam in (*cfg.families, *cfg.recon_families):
+        FAMILIES.get(fam, f"{where}: family")
+    bad = [f for f in cfg.recon_families if f not in cfg.families]
+    if bad:
+        raise ValueError(f"{where}: recon_families must be among families {cfg.families}")
+    for fam, table in cfg.family_options.items():
+        # A table of a registered family that this preset does not list is kept, unused.
+        FAMILIES.get(fam, f"{where}: [families.{fam}]")
+        valid = [o for o in family_options(fam) if o not in ("seed", "net_config")]
+        wrong = sorted(set(table) - {*valid, "rule"})
+        if wrong:
+            raise ValueError(
+                f"{where}: [families.{fam}] unknown option(s) {wrong}; valid: "
+                f"{', '.join([*valid, 'rule'])}"
+            )
+        if "rule" in table:
+            RULES.get(table["rule"], f"{where}: [families.{fam}] rule")
+    for enc in cfg.encoders:
+        ENCODERS.get(enc, f"{where}: encoder")
+    for enc, table in cfg.encoder_options.items():
+        ENCODERS.get(enc, f"{where}: [encoders.{enc}]")
+        fams = table.get("families", cfg.families)
+        if not isinstance(fams, (list, tuple)) or not all(isinstance(f, str) for f in fams):
+            raise ValueError(f"{where}: [encoders.{enc}] families must be a list of names")
+        for f in fams:
+            FAMILIES.get(f, f"{where}: [encoders.{enc}] families")
+        for key in ("motions", "batch"):
+            v = table.get(key, 0 if key == "motions" else 1)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if key == "motions" else 1):
+                raise ValueError(f"{where}: [encoders.{enc}] {key} must be an integer, got {v!r}")
+        try:
+            get_encoder(enc, f"{where}: [encoders.{enc}]", **cfg.encoder_kwargs(enc))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: [encoders.{enc}] {e}") from None
+    get_likelihood(cfg.vae["likelihood"], f"{where}: [vae] likelihood")
+    choose(PixelScale, cfg.vae["pixel_scale"], f"{where}: [vae] pixel_scale")
+    choose(DecodeMode, cfg.vae["decode"], f"{where}: [vae] decode")
+    choose(TTCMethod, cfg.ttc, f"{where}: ttc")
+
+
+def validate(cfg: ExperimentConfig) -> None:
+    """Refuse an inconsistent config, naming the file, preset and key."""
+    from ppl_ood.sim.scenarios import get_env
+
+    where = f"{cfg.source} (preset {cfg.preset!r})"
+    validate_parts(cfg, where)
+    if not cfg.train_envs or not cfg.test_envs:
+        raise ValueError(f"{where}: train_envs and test_envs must name at least one environment")
+    for env in {*cfg.train_envs, *cfg.test_envs, *cfg.drive_envs}:
+        # an unknown scenario or environment lists the valid ones
+        get_env(cfg.scenario, env, list(cfg.scenarios_dirs) or None)
+    overlap = sorted(set(cfg.train_envs) & set(cfg.test_envs))
+    if overlap or TRAIN_SET in cfg.test_envs:
+        raise ValueError(
+            f"{where}: test_envs must be other environments than train_envs (and not named "
+            f"{TRAIN_SET!r}, the held-out training set); shared: {overlap or [TRAIN_SET]}"
+        )
+    positive = (
+        "motions",
+        "predictor_epochs",
+        "batch_size",
+        "samples",
+        "patience",
+        "nll_samples",
+    )
+    for key in positive:
+        if getattr(cfg, key) < 1:
+            raise ValueError(f"{where}: {key} must be >= 1, got {getattr(cfg, key)}")
+    if cfg.samples < 2:
+        raise ValueError(f"{where}: samples must be >= 2 (a standard deviation needs two)")
+    if not 0.0 < cfg.val_fraction < 1.0:
+        raise ValueError(f"{where}: val_fraction must be in (0, 1), got {cfg.val_fraction}")
+    if min(cfg.test_motions, cfg.train_eval_motions) < 2:
+        raise ValueError(f"{where}: test_motions and train_eval_motions must be >= 2")
