@@ -61,7 +61,9 @@ def read_rows(files: list[str], indices: list[int]) -> dict[str, np.ndarray]:
     """The stored arrays at ``indices`` of the concatenated ``files`` (only those rows read).
 
     Returns:
-        ``images`` uint8 (N, 36, 64, 3), ``actions`` (N, 16), ``collided`` (N, 16), ``env`` (N,).
+        ``images`` uint8 (N, 36, 64, 3), ``actions`` (N, 16), ``collided`` (N, 16), ``env`` (N,),
+        and ``hit_kind``, ``hit_index``, ``hit_step`` (N,) when every file has crash
+        attribution (``schema_version`` 2).
 
     Raises:
         ValueError: If ``indices`` are not strictly increasing or lie outside the files.
@@ -81,8 +83,32 @@ def read_rows(files: list[str], indices: list[int]) -> dict[str, np.ndarray]:
         start += n
     if len(idx) and (idx[0] < 0 or idx[-1] >= start):
         raise ValueError(f"indices: must lie in [0, {start}) for these files")
-    keys = ("images", "actions", "collided", "env")
+    keys = ["images", "actions", "collided", "env"]
+    if all(p.has_attribution for p in parts):
+        keys += ["hit_kind", "hit_index", "hit_step"]
     return {k: np.concatenate([getattr(p, k) for p in parts]) for k in keys}
+
+
+def read_attribution(files: list[str], indices: list[int]) -> dict[str, np.ndarray]:
+    """``hit_kind``, ``hit_index``, ``hit_step`` (N,) at ``indices`` of the concatenated files.
+
+    Only those datasets are read. Empty when a file has no crash attribution (schema 1).
+    """
+    from ppl_ood.data.storage import ATTRIBUTION, open_motions
+
+    idx = np.asarray(indices, dtype=np.int64)
+    parts: dict[str, list] = {k: [] for k in ATTRIBUTION}
+    start = 0
+    for f in files:
+        with open_motions(f) as h:
+            n = int(h["images"].shape[0])
+            if any(k not in h for k in ATTRIBUTION):
+                return {}
+            local = idx[(idx >= start) & (idx < start + n)] - start
+            for k in ATTRIBUTION:
+                parts[k].append(np.asarray(h[k][local]) if len(local) else h[k][:0])
+        start += n
+    return {k: np.concatenate(v) for k, v in parts.items()}
 
 
 def reconstruct(vae, images, seed: int, chunk: int = 1024):

@@ -57,14 +57,15 @@ def test_scenarios_lists_envs_with_descriptions(capsys):
         head = rows.index(f"{scenario}: {info['description']}")  # built-ins: no file shown
         for k, (env, text) in enumerate(info["envs"].items()):
             assert rows[head + 1 + k].split() == [env, *text.split()]
-    assert "9 environments in 3 scenarios" in out
+    assert "12 environments in 3 scenarios" in out
 
 
 def test_resolve_specs_all_and_names():
     pick = lambda s, e: [(x.scenario, x.name) for x in resolve_specs(s, e)]  # noqa: E731
-    assert len(pick("all", "all")) == 9
+    assert len(pick("all", "all")) == 12
     assert pick("textures", "all") == [
-        ("textures", e) for e in ("test", "train_a", "train_b", "train_c")
+        ("textures", e)
+        for e in ("test", "test_all", "test_dark_ceiling", "train_a", "train_b", "train_c")
     ]
     assert pick("all", "train") == [("building", "train"), ("obstacles", "train")]
     assert pick("obstacles", "test_cones") == [("obstacles", "test_cones")]
@@ -79,7 +80,7 @@ def test_resolve_specs_all_and_names():
         ),
         (
             ["--scenario", "textures", "--env", "nope"],
-            r"--env .*valid names are: all, test, train_a",
+            r"--env .*valid names are: all, test, test_all, test_dark_ceiling, train_a",
         ),
         (
             ["--scenario", "all", "--env", "nope"],
@@ -124,8 +125,10 @@ def test_generate_then_show(tmp_path, capsys):
     assert h5.is_file() and (data / "textures" / "test.shards" / "manifest.json").is_file()
 
     png = tmp_path / "one.png"
+    capsys.readouterr()
     assert main(["show", str(h5), "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "2-s crashes by cause:" in capsys.readouterr().out
     figs = tmp_path / "figs"
     assert main(["show", str(data), "--out", str(figs)]) == 0
     assert (figs / "textures_test.png").is_file()

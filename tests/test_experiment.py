@@ -119,7 +119,7 @@ def test_run_folder_has_config_metrics_tables_and_every_figure(tiny_run):
     assert conf["experiment"]["motions"] == TINY["motions"] and conf["seeds"] == [0]
     assert conf["versions"]["torch"]
     assert json.loads((out / "metrics.json").read_text())["sets"].keys() == report["sets"].keys()
-    assert set(report["sets"]) == {"test_rearranged", "test_cones", "train"}
+    assert set(report["sets"]) == {"test_rearranged", "test_cones", "test_cones_sparse", "train"}
     for name in (
         "curves_test_cones",
         "curves_test_rearranged",
@@ -143,7 +143,7 @@ def test_run_folder_has_config_metrics_tables_and_every_figure(tiny_run):
         assert f"| {method} |" in table, method
     csv_rows = (out / "metrics.csv").read_text().splitlines()
     assert csv_rows[0].startswith("set,method,seed,averted@50%")
-    assert len(csv_rows) == 1 + 3 * 11  # 3 sets x 11 methods x 1 seed
+    assert len(csv_rows) == 1 + 4 * 11  # 4 sets x 11 methods x 1 seed
 
 
 def test_tables_are_computed_from_the_stored_predictions(tiny_run):
@@ -238,8 +238,26 @@ def test_cli_lists_experiments_and_rejects_unknown_names(tmp_path):
 
 def test_a_test_environment_that_is_also_trained_on_is_refused(tmp_path):
     src = load_experiment("textures", "quick").source
-    text = open(src).read().replace('test_envs = ["test"]', 'test_envs = ["train_a"]')
+    text = open(src).read().replace("test_envs = [\"test\", ", "test_envs = [\"train_a\", ")
     mine = tmp_path / "leaky.toml"
     mine.write_text(text)
     with pytest.raises(ValueError, match="test_envs must be other environments"):
         load_experiment(mine, "quick")
+
+
+def test_tables_by_cause_restrict_the_crashes_not_the_autonomy(tiny_run):
+    cfg, out, report = tiny_run
+    d = report["sets"]["test_cones"]
+    assert set(d["by_cause"]) == {"unfamiliar", "other"} and d["unfamiliar_objects"]
+    run = Run(cfg, out)
+    r = read_result(run.prediction(0, "test_cones", "bbb+vae"))
+    crashed = r["collided"][:, 7].astype(bool)
+    cone = np.isin(r["hit_index"], d["unfamiliar_objects"])
+    assert d["by_cause"]["unfamiliar"]["crashes_2s"] == int((crashed & cone).sum())
+    assert d["by_cause"]["other"]["crashes_2s"] == int((crashed & ~cone).sum())
+    if (crashed & cone).any():
+        want = sweep("uncertainty", crashed & cone, ttc_mean=r["ttc_mean"], ttc_std=r["ttc_std"])
+        got = Curve.from_dict(d["by_cause"]["unfamiliar"]["curves"]["bbb+vae"][0])
+        np.testing.assert_allclose(got.averted, want.averted)
+        np.testing.assert_allclose(got.autonomy, want.autonomy)  # over all motions
+    assert "by_cause" not in report["sets"]["test_rearranged"]  # nothing unfamiliar there

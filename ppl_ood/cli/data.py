@@ -243,7 +243,14 @@ def _show(args: argparse.Namespace) -> int:
         targets = [(path, out)]
     else:
         raise FileNotFoundError(f"PATH: {path} does not exist; pass a FILE.h5 or a folder")
+    from ppl_ood.data.storage import crash_shares
+
     for src, dst in targets:
         plot_grid(src, dst, rows=args.rows, cols=args.cols, seed=args.seed)
-        print(dst)
+        shares = crash_shares(src)
+        if shares is None:
+            what = "no crash attribution (schema_version 1; regenerate for it)"
+        else:
+            what = ", ".join(f"{k} {100 * v:.1f} %" for k, v in shares.items()) or "no crashes"
+        print(f"{dst}  (2-s crashes by cause: {what})")
     return 0

@@ -47,12 +47,20 @@ def record_motions(
 
     Returns:
         ``images`` uint8 (n, 36, 64, 3), ``actions`` float32 (n, 16), ``collided`` uint8
-        (n, 16), ``pose`` float32 (n, 3) (the start pose of each motion).
+        (n, 16), ``pose`` float32 (n, 3) (the start pose of each motion), and what each motion
+        hit first: ``hit_kind`` uint8 (n,) (codes of :data:`ppl_ood.data.storage.HIT_KINDS`),
+        ``hit_index`` int16 (n,) (the object's index, -1 wall, -2 none), ``hit_step`` int8 (n,).
     """
+    from ppl_ood.data.storage import HIT_KINDS
+
+    code = {k: i for i, k in enumerate(HIT_KINDS)}
     images = np.zeros((n, *IMAGE_SHAPE), dtype=np.uint8)  # (n, 36, 64, 3)
     actions = np.zeros((n, HORIZON), dtype=np.float32)  # (n, 16)
     collided = np.zeros((n, HORIZON), dtype=np.uint8)  # (n, 16)
     poses = np.zeros((n, 3), dtype=np.float32)  # (n, 3)
+    hit_kind = np.zeros(n, dtype=np.uint8)  # (n,) "none"
+    hit_index = np.full(n, -2, dtype=np.int16)  # (n,)
+    hit_step = np.full(n, -1, dtype=np.int8)  # (n,)
     pose = world.sample_free_pose(rng) if n > 0 else None
     for i in range(n):
         # float32 first: the render and the rollout see exactly the pose and actions stored,
@@ -64,10 +72,19 @@ def record_motions(
         actions[i] = act
         collided[i] = res.collided
         poses[i] = pose
+        hit_kind[i], hit_index[i], hit_step[i] = code[res.hit_kind], res.hit_index, res.crash_step
         pose = world.sample_free_pose(rng) if res.collided[-1] else np.asarray(res.end_pose)
         if on_motion is not None:
             on_motion()
-    return {"images": images, "actions": actions, "collided": collided, "pose": poses}
+    return {
+        "images": images,
+        "actions": actions,
+        "collided": collided,
+        "pose": poses,
+        "hit_kind": hit_kind,
+        "hit_index": hit_index,
+        "hit_step": hit_step,
+    }
 
 
 def first_crash_step(collided: np.ndarray) -> np.ndarray:

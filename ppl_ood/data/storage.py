@@ -7,10 +7,17 @@ One file holds the motions of one environment::
     collided  uint8   (N, 16)          cumulative labels: 1 if collided at or before step t
     pose      float32 (N, 3)           (x, y, yaw) of the car at each motion's start
     env       int64   (N,)             index of the environment in its scenario
+    hit_kind  uint8   (N,)             what the car hit first: an index into :data:`HIT_KINDS`
+                                       ("none", "wall", then the object kinds)
+    hit_index int16   (N,)             the object hit first (its index in the environment's
+                                       ``objects``), -1 for a wall, -2 when the motion is free
+    hit_step  int8    (N,)             the step of the first collision, -1 when free
 
-and root attributes (``schema_version`` and the provenance of :func:`provenance_attrs`). Files
-are written with ``track_times=False`` and fixed chunking/compression, so the same arrays and
-attributes give the same bytes. Readers never unpickle anything.
+(the three ``hit_*`` datasets since ``schema_version`` 2; version-1 files still load, without crash
+attribution: :attr:`MotionArrays.has_attribution` is False) and root attributes (``schema_version``
+and the provenance of :func:`provenance_attrs`). Files are written with ``track_times=False`` and
+fixed chunking/compression, so the same arrays and attributes give the same bytes. Readers never
+unpickle anything.
 """
 
 from __future__ import annotations
@@ -27,9 +34,16 @@ import numpy as np
 
 from ppl_ood.config import sha256_file as file_sha256  # noqa: F401  (re-exported)
 from ppl_ood.sim.car import HORIZON, IMAGE_SHAPE
+from ppl_ood.sim.scenarios import OBJECT_KEYS
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Version of the layout above; bump it when a dataset or a required attribute changes."""
+
+#: The versions this ppl-ood reads (1: without the crash-attribution datasets).
+READABLE_VERSIONS = (1, 2)
+
+#: Names of the ``hit_kind`` codes: 0 none, 1 wall, then the object kinds.
+HIT_KINDS: tuple[str, ...] = ("none", "wall", *OBJECT_KEYS)
 
 REGENERATE = "regenerate it with `ppl-ood generate`"
 
@@ -40,7 +54,13 @@ DATASETS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "collided": (np.dtype(np.uint8), (HORIZON,)),
     "pose": (np.dtype(np.float32), (3,)),
     "env": (np.dtype(np.int64), ()),
+    "hit_kind": (np.dtype(np.uint8), ()),
+    "hit_index": (np.dtype(np.int16), ()),
+    "hit_step": (np.dtype(np.int8), ()),
 }
+
+#: The datasets of crash attribution (absent from version-1 files).
+ATTRIBUTION = ("hit_kind", "hit_index", "hit_step")
 
 #: motions per HDF5 chunk (the images chunk is 256 * 6912 bytes, about 1.8 MB before compression)
 CHUNK_MOTIONS = 256
@@ -62,6 +82,9 @@ class MotionArrays:
         collided: uint8 (N, 16), cumulative.
         pose: float32 (N, 3).
         env: int64 (N,).
+        hit_kind: uint8 (N,) codes into :data:`HIT_KINDS`, or None (a version-1 file).
+        hit_index: int16 (N,) object hit first (-1 wall, -2 none), or None.
+        hit_step: int8 (N,) step of the first collision (-1 none), or None.
         attrs: Root attributes (JSON strings left as strings).
     """
 
@@ -70,14 +93,32 @@ class MotionArrays:
     collided: np.ndarray
     pose: np.ndarray
     env: np.ndarray
+    hit_kind: np.ndarray | None = None
+    hit_index: np.ndarray | None = None
+    hit_step: np.ndarray | None = None
     attrs: dict[str, Any] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
 
+    @property
+    def has_attribution(self) -> bool:
+        """Whether the file says what each crash hit (``schema_version`` >= 2)."""
+        return self.hit_kind is not None
+
     def arrays(self) -> dict[str, np.ndarray]:
-        """Return the five datasets as a name -> array dict."""
-        return {name: getattr(self, name) for name in DATASETS}
+        """Return the datasets present as a name -> array dict."""
+        return {name: getattr(self, name) for name in DATASETS if getattr(self, name) is not None}
+
+    def hit_kind_names(self) -> np.ndarray:
+        """(N,) the kind hit first as strings (``"none"``, ``"wall"``, ``"cone"``, ...).
+
+        Raises:
+            DataFileError: For a version-1 file (no attribution).
+        """
+        if self.hit_kind is None:
+            raise DataFileError(f"this file has no crash attribution (schema 1); {REGENERATE}")
+        return np.asarray(HIT_KINDS, dtype=object)[self.hit_kind]
 
     @property
     def spec(self) -> dict[str, Any]:
@@ -85,12 +126,16 @@ class MotionArrays:
         return json.loads(self.attrs.get("env_config", "{}"))
 
 
-def check_arrays(arrays: Mapping[str, np.ndarray], where: str = "arrays") -> int:
-    """Check names, dtypes and shapes of the five datasets; return N.
+def check_arrays(
+    arrays: Mapping[str, np.ndarray], where: str = "arrays", version: int = SCHEMA_VERSION
+) -> int:
+    """Check names, dtypes and shapes of the datasets of schema ``version``; return N.
 
     Args:
-        arrays: name -> array for every entry of :data:`DATASETS`.
+        arrays: name -> array for every entry of :data:`DATASETS` (version 1: without the
+            attribution datasets).
         where: What to call the arrays in a message (a file name).
+        version: The schema version the arrays follow.
 
     Returns:
         The common leading length N.
@@ -98,11 +143,13 @@ def check_arrays(arrays: Mapping[str, np.ndarray], where: str = "arrays") -> int
     Raises:
         DataFileError: On a missing dataset, a wrong dtype or shape, or mismatched lengths.
     """
-    missing = [name for name in DATASETS if name not in arrays]
+    names = [n for n in DATASETS if version >= 2 or n not in ATTRIBUTION]
+    missing = [name for name in names if name not in arrays]
     if missing:
         raise DataFileError(f"{where}: missing dataset(s) {missing}; {REGENERATE}")
     lengths = {}
-    for name, (dtype, tail) in DATASETS.items():
+    for name in names:
+        dtype, tail = DATASETS[name]
         arr = arrays[name]
         if np.dtype(arr.dtype) != dtype:
             raise DataFileError(
@@ -134,7 +181,7 @@ def write_motions(path: str | Path, arrays: Mapping[str, np.ndarray], attrs: Map
 
     Args:
         path: Destination ``.h5`` file; its folder must exist.
-        arrays: The five datasets (see :data:`DATASETS`), checked before anything is written.
+        arrays: The datasets of :data:`DATASETS`, checked before anything is written.
         attrs: Root attributes; dicts and lists are stored as JSON strings.
             ``schema_version`` is set here.
 
@@ -167,8 +214,9 @@ class AtomicH5:
         self._file = h5py.File(self.tmp, "w", libver="earliest")
         f = self._file
         f.attrs["schema_version"] = SCHEMA_VERSION
+        f.attrs["hit_kinds"] = json.dumps(list(HIT_KINDS))
         for key in sorted(self.attrs):
-            if key != "schema_version":
+            if key not in ("schema_version", "hit_kinds"):
                 f.attrs[key] = _attr_value(self.attrs[key])
         for name, (dtype, tail) in DATASETS.items():
             chunk = (max(1, min(CHUNK_MOTIONS, self.n)), *tail)
@@ -235,12 +283,12 @@ def open_motions(path: str | Path) -> h5py.File:
         version = f.attrs.get("schema_version")
         if version is None:
             raise DataFileError(f"{path}: no 'schema_version' attribute; {REGENERATE}")
-        if int(version) != SCHEMA_VERSION:
+        if int(version) not in READABLE_VERSIONS:
             raise DataFileError(
-                f"{path}: schema_version {int(version)} is not the supported version "
-                f"{SCHEMA_VERSION}; {REGENERATE} with this version of ppl-ood"
+                f"{path}: schema_version {int(version)} is not a supported version "
+                f"{READABLE_VERSIONS}; {REGENERATE} with this version of ppl-ood"
             )
-        check_arrays({k: f[k] for k in DATASETS if k in f}, where=str(path))
+        check_arrays({k: f[k] for k in DATASETS if k in f}, where=str(path), version=int(version))
     except BaseException:
         f.close()
         raise
@@ -251,6 +299,24 @@ def num_motions(path: str | Path) -> int:
     """The number of motions in a motions file (reads only the shape)."""
     with open_motions(path) as f:
         return int(f["images"].shape[0])
+
+
+def crash_shares(path: str | Path) -> dict[str, float] | None:
+    """Per cause (``wall`` or an object kind), its share of the file's crashes within 2 s.
+
+    Returns ``None`` for a version-1 file (no attribution) and ``{}`` when nothing crashes.
+    """
+    from ppl_ood.task import CRASH_STEP_2S
+
+    with open_motions(path) as f:
+        if "hit_kind" not in f:
+            return None
+        crashed = np.asarray(f["collided"][:, CRASH_STEP_2S]).astype(bool)
+        kinds = np.asarray(f["hit_kind"])[crashed]
+    if not len(kinds):
+        return {}
+    counts = np.bincount(kinds, minlength=len(HIT_KINDS))
+    return {HIT_KINDS[i]: float(c) / len(kinds) for i, c in enumerate(counts) if c}
 
 
 def read_attrs(path: str | Path) -> dict[str, Any]:
@@ -294,7 +360,7 @@ def read_motions(path: str | Path, rows: slice | np.ndarray | None = None) -> Mo
     with open_motions(path) as f:
         sel = slice(None) if rows is None else rows
         try:
-            arrays = {name: np.asarray(f[name][sel]) for name in DATASETS}
+            arrays = {name: np.asarray(f[name][sel]) for name in DATASETS if name in f}
         except OSError as err:
             raise DataFileError(
                 f"{path}: cannot read the data (truncated or corrupt: {err}); {REGENERATE}"

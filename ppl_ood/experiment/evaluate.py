@@ -168,53 +168,121 @@ def motion_intervals(
     return np.quantile(v, a, axis=0).tolist(), np.quantile(v, 1 - a, axis=0).tolist()
 
 
+def _table_of(run, loaded, betas, rules, names, seeds, with_scores=True) -> dict:
+    """Curves, the Table-I table and scores of one evaluated set (``loaded``: seed -> rows)."""
+    curves: dict[str, list[Curve]] = {}
+    scores: dict[str, list[dict]] = {}
+    problems: list[str] = []
+    for s in seeds:
+        rows = loaded[s]
+        for row in [*rows, DET_NLL]:
+            try:
+                cv = _curve_of(row, rows, betas[s], rules)
+            except ValueError as e:  # e.g. no crash within 2 s among these motions
+                problems.append(f"seed {s}, {display_name(row, names)}: {e}")
+                continue
+            if cv is not None:
+                curves.setdefault(row, []).append(cv)
+            if row in rows and with_scores:
+                scores.setdefault(row, []).append(_scores(row, rows[row]))
+    order = [r for r in [*(w.key for w in run.rows()), NLL_ROW, DET_NLL] if r in curves]
+    usable = {r: curves[r] for r in order if covers(curves[r])}
+    labels = {r: display_name(r, names) for r in usable}
+    table = averted_table({labels[r]: usable[r] for r in usable}) if usable else None
+    if table is not None and len(seeds) == 1:  # no spread over seeds: say so over motions
+        table["ci_over"] = "motions"
+        for r, trow in zip(usable, table["rows"]):
+            ci = motion_intervals(r, loaded[seeds[0]], betas[seeds[0]], rules)
+            if ci is not None:
+                trow["low"], trow["high"] = ci
+    elif table is not None:
+        table["ci_over"] = "seeds"
+    left_out = [
+        f"{display_name(r, names)}: its curve does not span 50-90 % autonomy; left out"
+        for r in order
+        if r not in usable
+    ]
+    return {
+        "table": table,
+        "curves": {r: [cv.to_dict() for cv in curves[r]] for r in order},
+        "scores": scores,
+        "problems": problems + left_out,
+    }
+
+
+#: Causes of a crash the tables are also restricted to: an unfamiliar object, or anything else.
+CAUSES = ("unfamiliar", "other")
+
+
+def unfamiliar_objects(run: Run, eval_set: str) -> list[int]:
+    """Indices of the objects of ``eval_set``'s environment unseen in the training environments."""
+    from ppl_ood.sim.familiarity import unfamiliar_objects as find
+    from ppl_ood.sim.scenarios import get_env
+
+    if eval_set == TRAIN_SET:
+        return []
+    c = run.cfg
+    dirs = list(c.scenarios_dirs) or None
+    train = [get_env(c.scenario, e, dirs).config for e in c.train_envs]
+    return find(get_env(c.scenario, eval_set, dirs).config, train)
+
+
+def _by_cause(rows: dict[str, dict], unfamiliar: list[int]) -> dict[str, dict[str, dict]] | None:
+    """The rows with their labels restricted to each cause (None without attribution).
+
+    A motion counts as a crash of cause C when it crashes within 2 s and what it hit first is C;
+    every other motion counts as safe. Autonomy stays the share of *all* motions let through,
+    so the curves answer: of the crashes caused by C, how many does the rule avert?
+    """
+    if not rows or not all("hit_index" in r for r in rows.values()):
+        return None
+    out: dict[str, dict[str, dict]] = {c: {} for c in CAUSES}
+    for key, r in rows.items():
+        crashed = r["collided"][:, CRASH_STEP_2S].astype(bool)  # (N,)
+        hit_unfamiliar = np.isin(r["hit_index"], unfamiliar)  # (N,)
+        for cause, mask in (("unfamiliar", hit_unfamiliar), ("other", ~hit_unfamiliar)):
+            keep = (crashed & mask).astype(np.uint8)[:, None]  # (N, 1)
+            out[cause][key] = {**r, "collided": r["collided"] * keep}  # (N, 16)
+    return out
+
+
 def evaluate_run(run: Run) -> dict:
-    """Curves, tables and scores of every set, row and seed of a run."""
+    """Curves, tables and scores of every set, row and seed of a run.
+
+    Each set also gets ``by_cause``: the same curves and tables on the crashes caused by the
+    environment's unfamiliar objects (unseen in training: :func:`unfamiliar_objects`) and on
+    the other crashes, when the data has crash attribution and the environment has such objects.
+    """
     c = run.cfg
     seeds = run.all_seeds()
     rules, names = row_rules(run), run.row_map()
     betas = {s: _det_nll_betas(run, s) for s in seeds}
     sets: dict[str, dict] = {}
     for eval_set in c.eval_sets:
-        curves: dict[str, list[Curve]] = {}
-        scores: dict[str, list[dict]] = {}
-        loaded = {}
-        problems: list[str] = []
-        for s in seeds:
-            loaded[s] = rows = _load_all(run, s, eval_set)
-            for row in [*rows, DET_NLL]:
-                try:
-                    cv = _curve_of(row, rows, betas[s], rules)
-                except ValueError as e:  # e.g. no crash within 2 s among these motions
-                    problems.append(f"seed {s}, {display_name(row, names)}: {e}")
-                    continue
-                if cv is not None:
-                    curves.setdefault(row, []).append(cv)
-                if row in rows:
-                    scores.setdefault(row, []).append(_scores(row, rows[row]))
-        order = [r for r in [*(w.key for w in run.rows()), NLL_ROW, DET_NLL] if r in curves]
-        usable = {r: curves[r] for r in order if covers(curves[r])}
-        labels = {r: display_name(r, names) for r in usable}
-        table = averted_table({labels[r]: usable[r] for r in usable}) if usable else None
-        if table is not None and len(seeds) == 1:  # no spread over seeds: say so over motions
-            table["ci_over"] = "motions"
-            for r, trow in zip(usable, table["rows"]):
-                ci = motion_intervals(r, loaded[seeds[0]], betas[seeds[0]], rules)
-                if ci is not None:
-                    trow["low"], trow["high"] = ci
-        elif table is not None:
-            table["ci_over"] = "seeds"
-        sets[eval_set] = {
-            "table": table,
-            "curves": {r: [cv.to_dict() for cv in curves[r]] for r in order},
-            "scores": scores,
-            "problems": problems
-            + [
-                f"{display_name(r, names)}: its curve does not span 50-90 % autonomy; left out"
-                for r in order
-                if r not in usable
-            ],
-        }
+        loaded = {s: _load_all(run, s, eval_set) for s in seeds}
+        sets[eval_set] = _table_of(run, loaded, betas, rules, names, seeds)
+        unfamiliar = unfamiliar_objects(run, eval_set)
+        causes = {s: _by_cause(loaded[s], unfamiliar) for s in seeds}
+        if unfamiliar and all(v is not None for v in causes.values()):
+            first = next(iter(loaded[seeds[0]].values()))
+            crashed = first["collided"][:, CRASH_STEP_2S].astype(bool)
+            n_unf = int((crashed & np.isin(first["hit_index"], unfamiliar)).sum())
+            sets[eval_set]["by_cause"] = {
+                cause: {
+                    **_table_of(
+                        run, {s: causes[s][cause] for s in seeds}, betas, rules, names, seeds,
+                        with_scores=False,
+                    ),  # fmt: skip
+                    "crashes_2s": n_unf if cause == "unfamiliar" else int(crashed.sum()) - n_unf,
+                }
+                for cause in CAUSES
+            }
+            sets[eval_set]["unfamiliar_objects"] = unfamiliar
+        elif unfamiliar:
+            sets[eval_set]["problems"].append(
+                "no crash attribution in these predictions (data of schema_version 1): the "
+                "tables by cause are left out; regenerate the data to get them"
+            )
         sub = _subsets(run, seeds, eval_set)
         if sub:
             sets[eval_set]["subsets"] = sub

@@ -1,7 +1,8 @@
 """The figures of a run folder (the paper's Figs. 3-9), from the stages' files and seed 0's VAE.
 
 - ``curves_<set>.png``: crashes averted against autonomy, every family dashed without and solid
-  with the VAE, NLL in grey (Figs. 4 and 6).
+  with the VAE, NLL in grey (Figs. 4 and 6); ``curves_<set>_unfamiliar.png`` and
+  ``curves_<set>_other.png`` on the crashes by cause, where the set has unfamiliar objects.
 - ``reconstructions.png``: training and test images, each with two sampled reconstructions
   (Figs. 3 and 7).
 - ``nll_histogram.png``: the VAE's NLL of the evaluated training-environment and test images
@@ -129,13 +130,19 @@ def write_figures(run: Run, sets: dict) -> dict[str, str]:
     def save(name: str, fig) -> None:
         written[name] = str(save_figure(fig, out_dir / f"{name}.png"))
 
+    names = run.row_map()
     for eval_set, d in sets.items():
-        names = run.row_map()
-        curves = {
-            display_name(r, names): Curve.from_dict(cds[0]) for r, cds in d["curves"].items()
-        }
-        if curves:
-            save(f"curves_{eval_set}", curves_figure(curves, title=f"{run.cfg.name}: {eval_set}"))
+        parts = [(eval_set, d, eval_set)]
+        for cause, bc in (d.get("by_cause") or {}).items():
+            parts.append((f"{eval_set}_{cause}", bc, f"{eval_set}, {cause}-object crashes"))
+        for name, part, title in parts:
+            curves = {
+                display_name(r, names): Curve.from_dict(cds[0])
+                for r, cds in part["curves"].items()
+            }
+            if curves:
+                fig = curves_figure(curves, title=f"{run.cfg.name}: {title}")
+                save(f"curves_{name}", fig)
     nll = {}
     for eval_set in run.cfg.eval_sets:
         path = run.prediction(0, eval_set, NLL_ROW)

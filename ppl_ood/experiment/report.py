@@ -71,6 +71,17 @@ def _markdown(run: Run, sets: dict, wall: dict) -> str:
                 )
                 + ".\n"
             )
+        for cause, bc in (d.get("by_cause") or {}).items():
+            what = (
+                "crashes caused by unfamiliar objects (unseen in training)"
+                if cause == "unfamiliar"
+                else "all other crashes"
+            )
+            lines.append(f"### {eval_set}: {what}, {bc['crashes_2s']} within 2 s\n")
+            if bc["table"] is not None:
+                lines.append(table_markdown(bc["table"]))
+            lines += [f"Note: {p}" for p in bc.get("problems", [])]
+            lines.append("")
         sc = {display_name(r, names): v[0] for r, v in d["scores"].items()}
         lines.append("| Method | AUROC (2 s) | AUPR (2 s) | Brier | ECE | mean TTC std (s) |")
         lines.append("|:--|--:|--:|--:|--:|--:|")

@@ -207,7 +207,7 @@ def predict_task(spec: dict) -> dict:
     from ppl_ood.inference.encoders import get_encoder
     from ppl_ood.models.io import load_family, load_vae
     from ppl_ood.registry import load_plugins
-    from ppl_ood.workflow import load_rows
+    from ppl_ood.workflow import load_rows, read_attribution
 
     load_plugins(spec.get("plugins", []), "plugins")
     torch.set_num_threads(1)
@@ -233,6 +233,7 @@ def predict_task(spec: dict) -> dict:
     arrays = pred.arrays()
     arrays["index"] = np.asarray(spec["indices"], dtype=np.int64)
     arrays["collided"] = m.collided.numpy().astype(np.uint8)
+    arrays |= read_attribution(spec["files"], spec["indices"])  # what each crash hit
     seconds = time.perf_counter() - t0
     write_result(Path(spec["out"]), arrays, _request(spec), seconds)
     return {"out": spec["out"], "skipped": False, "seconds": seconds}
@@ -249,7 +250,7 @@ def nll_task(spec: dict) -> dict:
 
     from ppl_ood.models.io import load_vae
     from ppl_ood.registry import load_plugins
-    from ppl_ood.workflow import load_rows
+    from ppl_ood.workflow import load_rows, read_attribution
 
     load_plugins(spec.get("plugins", []), "plugins")
     torch.set_num_threads(1)
@@ -261,6 +262,7 @@ def nll_task(spec: dict) -> dict:
         nll = vae.nll(m.images, num_samples=spec["nll_samples"]).numpy()  # (N,)
     arrays: dict[str, Any] = {"index": np.asarray(spec["indices"], dtype=np.int64), "nll": nll}
     arrays["collided"] = m.collided.numpy().astype(np.uint8)
+    arrays |= read_attribution(spec["files"], spec["indices"])
     seconds = time.perf_counter() - t0
     write_result(Path(spec["out"]), arrays, _request(spec), seconds)
     return {"out": spec["out"], "skipped": False, "seconds": seconds}

@@ -176,6 +176,24 @@ class Obstacles:
             d = np.minimum(d, _circle_sdf(px, py, self.circles).min(axis=1))
         return d
 
+    def nearest(self, point: np.ndarray) -> int:
+        """Index of the obstacle nearest to one point (boxes first, then circles), or -1.
+
+        Args:
+            point: (2,).
+
+        Returns:
+            The index into ``boxes`` then ``circles`` (the order of the constructor's lists).
+        """
+        px, py = np.asarray(point, dtype=np.float64).reshape(1, 2).T
+        d = np.concatenate(
+            [
+                _box_sdf(px, py, self.boxes)[0] if len(self.boxes) else np.zeros(0),
+                _circle_sdf(px, py, self.circles)[0] if len(self.circles) else np.zeros(0),
+            ]
+        )
+        return int(np.argmin(d)) if len(d) else -1
+
     def grid_distance(self, points: np.ndarray) -> np.ndarray:
         """Grid value at each point's nearest node (clamped to the grid).
 

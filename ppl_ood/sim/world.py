@@ -66,12 +66,23 @@ class RolloutResult:
             crash the car stays at its last collision-free substep pose.
         end_pose: float64 (3,): ``poses[-1]``.
         crash_step: First collided step, or -1 when the motion is free.
+        hit_index: What the car hit first: the index of the object in the environment's
+            ``objects`` (>= 0), :data:`HIT_WALL` (-1) for a wall, :data:`HIT_NONE` (-2) when the
+            motion is free. The obstacle nearest to the first footprint point inside the
+            collision radius.
+        hit_kind: ``"none"``, ``"wall"`` or the object's kind (``"cone"``, ``"box"``, ...).
     """
 
     collided: np.ndarray
     poses: np.ndarray
     end_pose: np.ndarray
     crash_step: int
+    hit_index: int = -2
+    hit_kind: str = "none"
+
+
+#: ``hit_index`` of a wall and of a free motion.
+HIT_WALL, HIT_NONE = -1, -2
 
 
 class World:
@@ -95,13 +106,21 @@ class World:
         walls = wall_boxes(self.cfg)
         self.parts: list[Part] = []
         feet: list[Box2D | Circle2D] = [b for b, _ in walls]
-        for o in self.cfg["objects"]:
+        owner = [HIT_WALL] * len(walls)  # per footprint: the object it belongs to, or a wall
+        for k, o in enumerate(self.cfg["objects"]):
             parts, fp = object_parts(o)
             self.parts.extend(parts)
             feet.extend(fp)
+            owner += [k] * len(fp)
         self.footprints = feet
+        is_box = [isinstance(f, Box2D) for f in feet]
         self.obstacles = Obstacles(
-            [f for f in feet if isinstance(f, Box2D)], [f for f in feet if isinstance(f, Circle2D)]
+            [f for f, b in zip(feet, is_box) if b], [f for f, b in zip(feet, is_box) if not b]
+        )
+        # the owner of each obstacle in the Obstacles order (boxes first, then circles)
+        self._owner = np.array(
+            [o for o, b in zip(owner, is_box) if b] + [o for o, b in zip(owner, is_box) if not b],
+            dtype=np.int64,
         )
         self.clearance = float(self.cfg["clearance"])
         rects = np.asarray(self.cfg["spawn"], dtype=np.float64)  # (R, 4)
@@ -278,15 +297,24 @@ class World:
         poses[1:, 1] = z[ends].imag
         poses[1:, 2] = th[ends]
         collided = np.zeros(HORIZON, dtype=np.uint8)
-        crash = -1
+        crash, hit = -1, HIT_NONE
         if first_point >= 0:
+            hit = int(self._owner[self.obstacles.nearest(centres[first_point])])
             first = first_point // len(FOOTPRINT_OFFSETS)  # 0: start, 1 + k*S + j: substep j of k
             crash = max(0, (first - 1) // SUBSTEPS)
             collided[crash:] = 1
             last = max(first - 1, 0)  # the last collision-free substep (or the start)
             poses[crash + 1 :] = (z[last].real, z[last].imag, th[last])
         poses[:, 2] = wrap_angle(poses[:, 2])
-        return RolloutResult(collided, poses, poses[-1].copy(), crash)
+        return RolloutResult(collided, poses, poses[-1].copy(), crash, hit, self.hit_kind(hit))
+
+    def hit_kind(self, hit_index: int) -> str:
+        """``"none"``, ``"wall"`` or the kind of object ``hit_index`` of this environment."""
+        if hit_index == HIT_NONE:
+            return "none"
+        if hit_index == HIT_WALL:
+            return "wall"
+        return str(self.cfg["objects"][hit_index]["kind"])
 
     def view_matrix(self, pose: np.ndarray) -> tuple:
         """The front camera's view matrix at a car pose.
@@ -461,13 +489,16 @@ def crash_rates(spec: EnvSpec, motions: int = 2000, seed: int = 0) -> dict:
         seed: Seed of the generator.
 
     Returns:
-        ``{"crash_rate_2s", "crash_rate_4s", "motions", "seconds", "us_per_motion"}``:
-        the fractions of motions with ``collided[CRASH_STEP_2S]`` and ``collided[-1]``.
+        ``{"crash_rate_2s", "crash_rate_4s", "crash_share_2s", "motions", "seconds",
+        "us_per_motion"}``: the fractions of motions with ``collided[CRASH_STEP_2S]`` and
+        ``collided[-1]``, and per cause (``wall`` or an object kind) its share of the 2-s
+        crashes.
     """
     if motions <= 0:
         raise ValueError(f"motions: must be positive, got {motions}")
     rng = np.random.default_rng(seed)
     c2 = c4 = 0
+    by_kind: dict[str, int] = {}
     with World(spec) as w:
         pose = None
         t0 = time.perf_counter()
@@ -477,11 +508,14 @@ def crash_rates(spec: EnvSpec, motions: int = 2000, seed: int = 0) -> dict:
             res = w.rollout(pose, rng.uniform(-1.0, 1.0, HORIZON))
             c2 += int(res.collided[CRASH_STEP_2S])
             c4 += int(res.collided[-1])
+            if res.collided[CRASH_STEP_2S]:
+                by_kind[res.hit_kind] = by_kind.get(res.hit_kind, 0) + 1
             pose = None if res.crash_step >= 0 else res.end_pose
         sec = time.perf_counter() - t0
     return {
         "crash_rate_2s": c2 / motions,
         "crash_rate_4s": c4 / motions,
+        "crash_share_2s": {k: v / max(1, c2) for k, v in sorted(by_kind.items())},
         "motions": motions,
         "seconds": sec,
         "us_per_motion": 1e6 * sec / motions,

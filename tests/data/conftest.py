@@ -16,6 +16,10 @@ def _motion_arrays(n: int = 10, env: int = 2, seed: int = 0) -> dict[str, np.nda
         "collided": (np.arange(16)[None, :] >= crash[:, None]).astype(np.uint8),
         "pose": rng.normal(size=(n, 3)).astype(np.float32),
         "env": np.full(n, env, dtype=np.int64),
+        # attribution: every crash hit a wall (code 1, index -1) at its first collided step
+        "hit_kind": np.where(crash < 16, 1, 0).astype(np.uint8),
+        "hit_index": np.where(crash < 16, -1, -2).astype(np.int16),
+        "hit_step": np.where(crash < 16, crash, -1).astype(np.int8),
     }
 
 

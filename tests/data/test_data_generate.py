@@ -57,12 +57,19 @@ def test_data_contract(small, spec):
         "collided": (np.uint8, (n, 16)),
         "pose": (np.float32, (n, 3)),
         "env": (np.int64, (n,)),
+        "hit_kind": (np.uint8, (n,)),
+        "hit_index": (np.int16, (n,)),
+        "hit_step": (np.int8, (n,)),
     }
     for name, (dtype, shape) in expected.items():
         arr = getattr(m, name)
         assert arr.dtype == dtype and arr.shape == shape, name
+    # attribution agrees with the labels: a crash at step t is hit_step t, a free motion none
+    first = np.where(m.collided.any(1), m.collided.argmax(1), -1)
+    np.testing.assert_array_equal(m.hit_step, first)
+    assert np.all((m.hit_index == -2) == (first < 0)) and np.all((m.hit_kind == 0) == (first < 0))
     a = m.attrs
-    assert a["schema_version"] == 1
+    assert a["schema_version"] == 2 and json.loads(a["hit_kinds"])[:2] == ["none", "wall"]
     assert (a["dt"], a["speed"], a["max_steer_deg"], a["horizon"]) == (
         DT,
         SPEED,

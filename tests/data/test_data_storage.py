@@ -71,7 +71,7 @@ def test_other_schema_version(motion_arrays, tmp_path):
     path = write_motions(tmp_path / "m.h5", motion_arrays(), ATTRS)
     with h5py.File(path, "r+") as f:
         f.attrs["schema_version"] = SCHEMA_VERSION + 1
-    with pytest.raises(DataFileError, match=r"m\.h5: schema_version 2 is not the supported"):
+    with pytest.raises(DataFileError, match=r"m\.h5: schema_version 3 is not a supported version"):
         read_motions(path)
     with h5py.File(path, "r+") as f:
         del f.attrs["schema_version"]
@@ -105,3 +105,21 @@ def test_contract_violations(motion_arrays, tmp_path, name, bad, match):
     with pytest.raises(DataFileError, match=match):  # the writer refuses the same arrays
         write_motions(tmp_path / "w.h5", arrays, ATTRS)
     assert not (tmp_path / "w.h5").exists()
+
+
+def test_a_version_1_file_still_loads_without_attribution(motion_arrays, tmp_path):
+    arrays = motion_arrays()
+    path = write_motions(tmp_path / "m.h5", arrays, ATTRS)
+    with h5py.File(path, "r+") as f:  # what a version-1 file looks like
+        f.attrs["schema_version"] = 1
+        for name in ("hit_kind", "hit_index", "hit_step"):
+            del f[name]
+    m = read_motions(path)
+    assert not m.has_attribution and m.hit_index is None
+    np.testing.assert_array_equal(m.collided, arrays["collided"])
+    with pytest.raises(DataFileError, match="no crash attribution"):
+        m.hit_kind_names()
+    with h5py.File(path, "r+") as f:  # a version-2 file must have them
+        f.attrs["schema_version"] = 2
+    with pytest.raises(DataFileError, match="missing dataset"):
+        read_motions(path)

@@ -40,8 +40,8 @@ def _no_user_env(monkeypatch):
 def test_builtin_scenarios():
     assert list_scenarios() == {
         "building": ["test", "train"],
-        "obstacles": ["test_cones", "test_rearranged", "train"],
-        "textures": ["test", "train_a", "train_b", "train_c"],
+        "obstacles": ["test_cones", "test_cones_sparse", "test_rearranged", "train"],
+        "textures": ["test", "test_all", "test_dark_ceiling", "train_a", "train_b", "train_c"],
     }
     for sc, envs in list_scenarios().items():
         for i, e in enumerate(envs):
@@ -65,10 +65,37 @@ def test_textures_share_geometry_and_cones_only_in_test():
     assert sorted(kinds["train"]) == sorted(kinds["test_rearranged"])
 
 
+def test_texture_test_sets_change_what_they_say():
+    """test: walls and floor (paper V-A); test_dark_ceiling: the ceiling; test_all: all three."""
+    tex = {e: get_env("textures", e).config["textures"] for e in
+           ("train_a", "test", "test_dark_ceiling", "test_all")}  # fmt: skip
+    changed = {
+        e: {k for k in ("wall", "floor", "ceiling") if tex[e][k] != tex["train_a"][k]}
+        for e in ("test", "test_dark_ceiling", "test_all")
+    }
+    assert changed == {
+        "test": {"wall", "floor"},
+        "test_dark_ceiling": {"ceiling"},
+        "test_all": {"wall", "floor", "ceiling"},
+    }
+    trained = [get_env("textures", e).config["textures"] for e in ("train_a", "train_b", "train_c")]
+    assert all(tex["test"]["ceiling"] == t["ceiling"] for t in trained)  # the training ceiling
+
+
+def test_cones_cause_a_real_share_of_the_crashes_where_the_car_drives():
+    """Decided from crash attribution of the random controller, before any model (issue 10)."""
+    from ppl_ood.sim.world import crash_rates
+
+    dense = crash_rates(get_env("obstacles", "test_cones"), motions=2000, seed=3)
+    sparse = crash_rates(get_env("obstacles", "test_cones_sparse"), motions=2000, seed=3)
+    assert dense["crash_share_2s"]["cone"] >= 0.25  # measured 0.30 on 5,000 motions, seed 1
+    assert sparse["crash_share_2s"]["cone"] < dense["crash_share_2s"]["cone"]
+
+
 def test_unknown_names_list_valid_ones():
     with pytest.raises(UnknownNameError, match="scenario.*'nope'.*building, obstacles, textures"):
         get_env("nope", "train")
-    with pytest.raises(UnknownNameError, match="'trian'.*test, train_a, train_b, train_c"):
+    with pytest.raises(UnknownNameError, match="'trian'.*test, test_all, .*train_a, train_b"):
         get_env("textures", "trian")
 
 

@@ -232,3 +232,33 @@ def test_report_main(capsys):
     assert all(0 <= d["crash_rate_2s"] <= d["crash_rate_4s"] <= 1 for d in lines)
     t = motion_timing(get_env("textures", "train_a"), motions=20, rounds=1)
     assert t["render_ms"] > 0 and t["ratio"] > 0
+
+
+# ----------------------------------------------------------------------------- crash attribution
+def test_attribution_names_the_object_driven_at():
+    """Drive straight at each of three objects: its kind and index come back; at the far wall:
+    "wall"; along a free lane: "none"."""
+    objects = [
+        {"kind": "box", "pose": [3.0, 1.0, 0], "size": [0.4, 0.4, 0.5]},
+        {"kind": "cone", "pose": [3.0, 2.0, 0]},
+        {"kind": "cylinder", "pose": [3.0, 3.0, 0], "radius": 0.2, "height": 0.6},
+    ]
+    spec = make_spec([{"points": [[0, 0], [20, 0], [20, 4], [0, 4]], "closed": True}], objects)
+    with World(spec) as w:
+        for k, o in enumerate(objects):
+            res = w.rollout(np.array([2.0, o["pose"][1], 0.0]), np.zeros(HORIZON))
+            assert res.crash_step >= 0
+            assert (res.hit_index, res.hit_kind) == (k, o["kind"])
+        free = w.rollout(np.array([4.5, 1.5, 0.0]), np.zeros(HORIZON))  # 8 m of free floor
+        assert (free.crash_step, free.hit_index, free.hit_kind) == (-1, -2, "none")
+        res = w.rollout(np.array([12.5, 1.5, 0.0]), np.zeros(HORIZON))  # the wall at x = 20
+        assert (res.hit_index, res.hit_kind) == (-1, "wall") and res.crash_step >= 0
+
+
+def test_crash_rates_share_by_cause():
+    spec = get_env("obstacles", "test_cones")
+    r = crash_rates(spec, motions=300, seed=1)
+    shares = r["crash_share_2s"]
+    assert abs(sum(shares.values()) - 1.0) < 1e-9 and set(shares) <= {
+        "wall", "box", "cylinder", "table", "shelf", "cone"
+    }  # fmt: skip
