@@ -14,7 +14,7 @@ r"""SVI training of the VAE and of every predictor family [III-C, III-D].
 
 Both run :func:`~ppl_ood.inference.fit.fit_svi` (early stopping, tqdm, exact resume from
 ``out_dir/resume``) and, with ``out_dir``, end by writing the model checkpoint
-(:func:`ppl_ood.checkpoint.save_vae` / :func:`~ppl_ood.checkpoint.save_family`).
+(:func:`ppl_ood.models.io.save_vae` / :func:`~ppl_ood.models.io.save_family`).
 Pyro overhead is kept low: one fused Adam (:class:`~ppl_ood.inference.optim.FusedAdam`),
 Pyro's validation checks off in the hot loop (``TrainConfig.pyro_validation``), and one flat
 weight site per family.

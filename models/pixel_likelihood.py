@@ -123,13 +123,10 @@ class PixelLikelihood:
         name: The registered name.
         has_scale: Whether it takes a log-scale (then the VAE learns one per channel, or per
             pixel with ``pixel_scale = "pixel"``); ``False``: the decoder output alone.
-        is_mass: Whether ``log_prob`` is a probability mass of the 8-bit image (``True``) or a
-            density on ``[0, 1]^D`` (``False``); the NLL's unit depends on it.
     """
 
     name: str = ""
     has_scale: bool = True
-    is_mass: bool = False
 
     @staticmethod
     def build(raw: Tensor, log_scale: Tensor | None) -> dist.TorchDistribution:
@@ -154,8 +151,6 @@ class DiscretizedLogisticLikelihood(PixelLikelihood):
     k/255 + 1/510]``, the two edge bins open to -inf / +inf (PixelCNN++, Salimans et al. 2017).
     ``-log p(x)`` is in nats per *8-bit image* (a probability, not a density).
     """
-
-    is_mass = True
 
     @staticmethod
     def build(raw, log_scale):  # noqa: D102

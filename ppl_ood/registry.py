@@ -140,9 +140,9 @@ class Registry:
         names = ", ".join(sorted(self._entries)) or "(none)"
         return UnknownNameError(
             f"{arg or self.kind}: unknown name {getattr(name, 'value', name)!r}; valid names are: "
-            f"{names} (registered {self.kind} names). A {self.kind} defined in your own module is "
-            f"registered with @{self.decorator}('name') and loaded with --plugin MODULE (or "
-            'plugins = ["MODULE"] in an experiment TOML)'
+            f"{names} (registered {self.kind} names). Your own {self.kind}, defined in a "
+            f"module, is registered with @{self.decorator}('name') and loaded with --plugin "
+            'MODULE (or plugins = ["MODULE"] in an experiment TOML)'
         )
 
     def names(self) -> list[str]:

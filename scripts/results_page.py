@@ -83,6 +83,66 @@ def _vae_effect(metrics: dict) -> list[str]:
     return out
 
 
+#: "Methods alike on the training environments": the largest spread (points, mean over the
+#: autonomy levels) between the predictor rows that still counts as alike. Fixed before any run.
+ALIKE_POINTS = 5.0
+
+
+def _means(table: dict | None) -> dict[str, float]:
+    if not table:
+        return {}
+    return {r["method"]: sum(r["averted"]) / len(r["averted"]) for r in table["rows"]}
+
+
+def _claims(metrics: dict) -> list[str]:
+    """The paper's claims, each with what this run measured and whether it holds.
+
+    Numbers are crashes averted (%), averaged over the 50-90 % autonomy levels (and over
+    seeds, as in the tables). The claims [V]: every family + VAE >= itself out of distribution
+    (on the unfamiliar textures; on the crashes unfamiliar objects caused); NLL alone is poor
+    (below every family + VAE); Deterministic + NLL <= Deterministic; the methods are alike on
+    the training environments (spread <= ALIKE_POINTS).
+    """
+    rows = ["| claim | set | measured (mean over 50-90 %) | holds |", "|:--|:--|:--|:--|"]
+    for eval_set, d in metrics["sets"].items():
+        parts = [("all crashes", d.get("table"))]
+        if d.get("by_cause"):
+            parts.append(("unfamiliar-object crashes", d["by_cause"]["unfamiliar"]["table"]))
+        for what, table in parts:
+            m = _means(table)
+            if not m:
+                continue
+            where = f"`{eval_set}`, {what}"
+            if eval_set == "train":
+                preds = {k: v for k, v in m.items() if "NLL" not in k}
+                spread = max(preds.values()) - min(preds.values())
+                rows.append(
+                    f"| methods alike on training environments | {where} | spread "
+                    f"{spread:.1f} points | {'yes' if spread <= ALIKE_POINTS else 'no'} |"
+                )
+                continue
+            diffs = {f: m[f + " + VAE"] - m[f] for f in m if f + " + VAE" in m}
+            if diffs:
+                ok = all(v >= 0 for v in diffs.values())
+                text = ", ".join(f"{f} {v:+.1f}" for f, v in diffs.items())
+                verdict = "yes" if ok else "no"
+                rows.append(f"| family + VAE >= family | {where} | {text} | {verdict} |")
+            vae_rows = [v for k, v in m.items() if k.endswith(" + VAE")]
+            if "NLL" in m and vae_rows:
+                ok = m["NLL"] < min(vae_rows)
+                rows.append(
+                    f"| NLL alone is poor (below every + VAE row) | {where} | NLL {m['NLL']:.1f}, "
+                    f"lowest + VAE {min(vae_rows):.1f} | {'yes' if ok else 'no'} |"
+                )
+            if "Deterministic + NLL" in m and "Deterministic" in m:
+                a, b = m["Deterministic + NLL"], m["Deterministic"]
+                rows.append(
+                    f"| Deterministic + NLL <= Deterministic | {where} | {a:.1f} vs {b:.1f} | "
+                    f"{'yes' if a <= b + 1e-9 else 'no'} |"
+                )
+    return rows if len(rows) > 2 else []
+
+
 def build_page(runs: list[Path], out: Path, notes: Path | None = None) -> str:
     """Write the page to ``out`` (figures under ``out``'s folder ``results/``); return it.
 
@@ -116,6 +176,10 @@ def build_page(runs: list[Path], out: Path, notes: Path | None = None) -> str:
         )
         table = (run / "table.md").read_text().split("\n", 1)[1]  # drop its title line
         parts.append(table.replace("\n## ", "\n### "))
+        claims = _claims(metrics)
+        if claims:
+            parts.append("The paper's claims, checked on this run:\n")
+            parts.append("\n".join(claims) + "\n")
         effect = _vae_effect(metrics)
         if effect:
             parts.append("What the VAE changes (measured, points of crashes averted):\n")

@@ -13,7 +13,7 @@ from ppl_ood.data.storage import read_motions
 from ppl_ood.sim.report import main as report_main
 from ppl_ood.sim.scenarios import ENV_VAR, describe_scenarios
 
-# The README's example of a user's scenario file (keep the two identical).
+# The example of a user's scenario file in docs/data.md (keep the two identical).
 README_TOML = """\
 [scenario]
 name = "garage"

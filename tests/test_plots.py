@@ -1,4 +1,4 @@
-"""The figure library (ppl_ood/plots.py) and the 2-D embeddings (ppl_ood/embed.py)."""
+"""The figure library (ppl_ood/figures/) and the 2-D embeddings (ppl_ood/figures/embed.py)."""
 
 from __future__ import annotations
 

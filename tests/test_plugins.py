@@ -211,3 +211,12 @@ def test_registering_badly_is_refused():
         register_encoder("Bad Name", object)
     with pytest.raises(TypeError, match="PixelLikelihood"):
         register_likelihood("x_for_test", int)
+
+
+def test_reproduce_plugin_option_reaches_the_worker_processes(plugin_dir):
+    from ppl_ood.experiment import load_experiment
+
+    path = plugin_dir / "my.toml"
+    path.write_text(TOML.replace('plugins = ["my_plugin"]', "plugins = []"))
+    cfg = load_experiment(path, "tiny", plugins=["my_plugin"])
+    assert cfg.plugins == ("my_plugin",)  # so every task spec carries it to its worker

@@ -46,7 +46,12 @@ def _reproduce(args: argparse.Namespace) -> int:
         return 0
     if args.experiment is None or args.out is None:
         raise ValueError("reproduce: pass EXPERIMENT and --out DIR (or --list)")
-    cfg = load_experiment(args.experiment, args.preset, scenarios_dirs=args.scenarios_dir)
+    cfg = load_experiment(
+        args.experiment,
+        args.preset,
+        scenarios_dirs=args.scenarios_dir,
+        plugins=getattr(args, "plugin", []),  # worker processes import them as well
+    )
     t0 = time.perf_counter()
     reproduce(cfg, args.out, seeds=args.seeds, workers=args.workers, progress=not args.no_progress)
     print((args.out / "table.md").read_text())

@@ -53,7 +53,7 @@ class Curve:
     """Crashes averted against autonomy over a rule's operating points (K of them).
 
     Attributes:
-        rule: The rule's name (a :class:`RuleName` value).
+        rule: The rule's registered name.
         autonomy: (K,) fraction of motions without intervention, strictly increasing.
         averted: (K,) fraction of 2 s crashes in which the rule intervened.
         betas: (K, P) the thresholds of each point, one column per ``beta_names``.

@@ -88,7 +88,8 @@ class DecisionRule:
             raise ValueError("ttc_std: standard deviations must be >= 0")
         return out
 
-    def _betas(self, beta: object) -> np.ndarray:
+    def thresholds(self, beta: object) -> np.ndarray:
+        """``beta`` as a (K, P) array of K settings of the rule's P thresholds (checked)."""
         p = len(self.beta_names)
         b = np.asarray(beta, dtype=np.float64)
         if p == 1 and b.ndim <= 1:
@@ -113,12 +114,16 @@ class DecisionRule:
             Boolean mask (N,) or (K, N). ``beta = +inf`` means always, ``-inf`` never.
         """
         x = self.inputs(inputs)
-        b = self._betas(beta)  # (K, P)
-        mask = self._apply(b, x)  # (K, N)
+        b = self.thresholds(beta)  # (K, P)
+        mask = self.apply(b, x)  # (K, N)
         scalar = np.ndim(beta) == 0 or (len(self.beta_names) > 1 and np.ndim(beta) == 1)
         return mask[0] if scalar else mask
 
-    def _apply(self, b: np.ndarray, x: dict[str, np.ndarray]) -> np.ndarray:
+    def apply(self, b: np.ndarray, x: dict[str, np.ndarray]) -> np.ndarray:
+        """The rule itself, for a subclass to define: (K, N) mask for thresholds ``b`` (K, P).
+
+        ``x`` holds the (N,) arrays named in :attr:`consumes`, already checked.
+        """
         raise NotImplementedError
 
     def break_even(self, **inputs: np.ndarray) -> np.ndarray:
@@ -161,7 +166,7 @@ class UncertaintyRule(DecisionRule):
     consumes = ("ttc_mean", "ttc_std")
     beta_names = ("beta_sigma",)
 
-    def _apply(self, b, x):
+    def apply(self, b, x):  # noqa: D102 (see DecisionRule.apply)
         with np.errstate(invalid="ignore"):
             m = x["ttc_mean"][None, :] - b * x["ttc_std"][None, :] < self.threshold  # (K, N)
         return _limits(b, m)
@@ -181,7 +186,7 @@ class DeterministicRule(DecisionRule):
     consumes = ("ttc_mean",)
     beta_names = ("beta_mu",)
 
-    def _apply(self, b, x):
+    def apply(self, b, x):  # noqa: D102 (see DecisionRule.apply)
         return _limits(b, x["ttc_mean"][None, :] - b < self.threshold)  # (K, N)
 
     def break_even(self, ttc_mean):
@@ -197,7 +202,7 @@ class NLLRule(DecisionRule):
     beta_names = ("beta_nll",)
     increasing = False
 
-    def _apply(self, b, x):
+    def apply(self, b, x):  # noqa: D102 (see DecisionRule.apply)
         return x["nll"][None, :] > b  # (K, N); +-inf behave as the trivial rules already
 
     def break_even(self, nll):
@@ -230,9 +235,9 @@ class DeterministicNLLRule(DecisionRule):
             )
         self.max_nll_thresholds = max_nll_thresholds
 
-    def _apply(self, b, x):
-        det = DeterministicRule(self.threshold)._apply(b[:, :1], x)  # (K, N)
-        return det | NLLRule()._apply(b[:, 1:], x)
+    def apply(self, b, x):  # noqa: D102 (see DecisionRule.apply)
+        det = DeterministicRule(self.threshold).apply(b[:, :1], x)  # (K, N)
+        return det | NLLRule().apply(b[:, 1:], x)
 
     def sweep(self, collided: object, **inputs: object) -> Curve:
         r"""The upper envelope of all (autonomy, averted) points over both thresholds.
@@ -336,10 +341,10 @@ def evaluate_at(
     y = crashed_within_2s(collided)
     x = r.inputs(inputs, len(y))
     c = n_crashes(y)
-    b = r._betas(betas)  # (K, P)
+    b = r.thresholds(betas)  # (K, P)
     n_int = np.empty(len(b), dtype=np.int64)
     c_int = np.empty(len(b), dtype=np.int64)
     for s in range(0, len(b), 256):  # chunks bound the (K, N) mask
-        m = r._apply(b[s : s + 256], x)  # (k, N)
+        m = r.apply(b[s : s + 256], x)  # (k, N)
         n_int[s : s + 256], c_int[s : s + 256] = m.sum(1), (m & y[None, :]).sum(1)
     return make_curve(r.name, len(y) - n_int, c_int, b, r.beta_names, len(y), c, ties)

@@ -76,6 +76,7 @@ def load_experiment(
     preset: str = Preset.QUICK.value,
     overrides: dict | None = None,
     scenarios_dirs: list[str | Path] | None = None,
+    plugins: list[str] | None = None,
 ) -> ExperimentConfig:
     """Resolve one preset of an experiment config.
 
@@ -89,6 +90,8 @@ def load_experiment(
             ``vae``, ``families`` and ``encoders`` take tables merged key by key.
         scenarios_dirs: More folders of scenario files (``reproduce --scenarios-dir``), after
             the file's own ``scenarios_dirs``.
+        plugins: More plugin modules (``reproduce --plugin``), after the file's ``plugins``;
+            the worker processes import them too.
 
     Returns:
         The :class:`ExperimentConfig`.
@@ -139,7 +142,9 @@ def load_experiment(
     missing = [n for n in (*HEAD_KEYS, *SETTING_NAMES) if n not in values and _is_required(n)]
     if missing:
         raise ValueError(f"{path} (preset {preset!r}): missing key(s) {missing}")
-    load_plugins(values.get("plugins", ()), f"{path} [experiment] plugins")
+    extra = [m for m in plugins or [] if m not in values.get("plugins", ())]
+    values["plugins"] = (*values.get("plugins", ()), *extra)
+    load_plugins(values["plugins"], f"{path} [experiment] plugins")
     dirs = [str((path.parent / d).resolve()) for d in values.pop("scenarios_dirs", ())]
     for d in scenarios_dirs or []:
         if not Path(d).is_dir():
