@@ -261,3 +261,29 @@ def test_tables_by_cause_restrict_the_crashes_not_the_autonomy(tiny_run):
         np.testing.assert_allclose(got.averted, want.averted)
         np.testing.assert_allclose(got.autonomy, want.autonomy)  # over all motions
     assert "by_cause" not in report["sets"]["test_rearranged"]  # nothing unfamiliar there
+
+
+def test_reproduce_finds_a_user_scenario_with_scenarios_dir(tmp_path, monkeypatch, capsys):
+    from test_cli_data import README_TOML  # the docs' garage scenario
+
+    from ppl_ood.sim.scenarios import ENV_VAR
+
+    monkeypatch.delenv(ENV_VAR, raising=False)
+    scen = tmp_path / "scen"
+    scen.mkdir()
+    (scen / "garage.toml").write_text(README_TOML)
+    src = open(load_experiment("building", "quick").source).read()
+    mine = tmp_path / "garage_exp.toml"
+    mine.write_text(src.replace('scenario = "building"', 'scenario = "garage"'))
+    with pytest.raises(ValueError, match="garage"):
+        load_experiment(mine, "quick")  # not found without the folder
+    cfg = load_experiment(mine, "quick", scenarios_dirs=[scen])
+    assert cfg.scenario == "garage" and cfg.scenarios_dirs == (str(scen.resolve()),)
+    # the option on the command line: an unknown preset fails after the scenario was found
+    argv = ["reproduce", str(mine), "--preset", "huge", "--scenarios-dir", str(scen),
+            "--out", str(tmp_path / "run")]  # fmt: skip
+    assert cli_main(argv) == 2 and "unknown name 'huge'" in capsys.readouterr().err
+    nope = ["reproduce", str(mine), "--preset", "quick", "--scenarios-dir", str(tmp_path / "nope"),
+            "--out", str(tmp_path / "run")]  # fmt: skip
+    assert cli_main(nope) == 2
+    assert "--scenarios-dir" in capsys.readouterr().err
