@@ -154,3 +154,14 @@ def test_no_private_name_is_imported_across_modules():
                 if attr and attr.startswith("_") and not attr.startswith("__"):
                     bad.append(f"{path.relative_to(ROOT)} imports {mod}.{attr}")
     assert bad == []
+
+
+def test_the_command_line_and_the_simulator_workers_load_without_torch():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, ppl_ood, ppl_ood.cli, ppl_ood.sim.world, ppl_ood.data.generate; "
+        "sys.exit(int('torch' in sys.modules or 'pyro' in sys.modules))"
+    )
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
