@@ -12,6 +12,12 @@ the analytic Gaussian KL for ``bbb``. Both are timed in the same run on one thre
 The VAE's step (``MeanField_ELBO``, analytic Gaussian KL) is timed the same way (``"vae"``;
 not part of ``max_ratio``).
 
+``"bf16"``: the same Pyro SVI step of the VAE and of every family in fp32 and under
+``torch.autocast("cpu", dtype=torch.bfloat16)``, timed interleaved in this run (``speedup`` =
+fp32 time / bf16 time), and how far the loss moves: ``loss_rel_diff`` is
+|loss_bf16 - loss_fp32| / |loss_fp32| of one ELBO evaluation at the same parameters and seed.
+Whether bf16 is "equal within tolerance" is read off these numbers; no option uses it yet.
+
 ``run(tiny=True)`` uses a smaller batch and fewer repeats (< 20 s, for the test suite).
 """
 
@@ -157,6 +163,52 @@ def _median_times(fns: dict, warmup: int, repeats: int) -> dict[str, float]:
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+def _bf16_part(images, actions, collided, warmup: int, repeats: int) -> dict:
+    """fp32 vs bf16-autocast SVI steps (VAE and every family): speed-up and loss change."""
+    from ppl_ood.models.elbo import MeanField_ELBO
+    from ppl_ood.models.vae import VAE
+
+    def timed(model, guide, elbo, args, kwargs):
+        svi = pyro.infer.SVI(model, guide, FusedAdam({"lr": 1e-3}), elbo)
+
+        def step(bf16):
+            with pyro.validation_enabled(False), torch.autocast(
+                "cpu", dtype=torch.bfloat16, enabled=bf16
+            ):
+                return svi.step(*args, **kwargs)
+
+        def loss(bf16):
+            torch.manual_seed(7)
+            with torch.no_grad(), pyro.validation_enabled(False), torch.autocast(
+                "cpu", dtype=torch.bfloat16, enabled=bf16
+            ):
+                return float(elbo.loss(model, guide, *args, **kwargs))
+
+        l32, l16 = loss(False), loss(True)
+        fns = {"fp32": lambda: step(False), "bf16": lambda: step(True)}
+        t = _median_times(fns, warmup, repeats)
+        return {
+            "fp32_s": t["fp32"],
+            "bf16_s": t["bf16"],
+            "speedup": t["fp32"] / t["bf16"],
+            "loss_rel_diff": abs(l16 - l32) / max(abs(l32), 1e-12),
+        }
+
+    out = {}
+    pyro.clear_param_store()
+    torch.manual_seed(0)
+    vae = VAE()
+    x = torch.round(images * 255) / 255
+    out["vae"] = timed(vae.model, vae.guide, MeanField_ELBO(), (x,), {"num_data": NUM_DATA})
+    for name in FAMILIES:
+        pyro.clear_param_store()
+        fam = get_family(name, **({"num_members": 2} if name == "bootstrap" else {}))
+        target = fam.member(0) if name == "bootstrap" else fam
+        args = (images, actions, collided)
+        out[name] = timed(target.model, target.guide, target.elbo(), args, {"num_data": NUM_DATA})
+    return out
+
+
 def run(tiny: bool = False) -> dict:
     """Time one SVI step per family against plain PyTorch; return seconds and ratios."""
     threads = torch.get_num_threads()
@@ -196,6 +248,7 @@ def run(tiny: bool = False) -> dict:
         t = _median_times(_vae_step_fns(x, 1e-3), warmup, max(3, repeats // 4))
         out["vae"] = {"pyro_s": t["pyro"], "torch_s": t["torch"], "ratio": t["pyro"] / t["torch"]}
         out["target_ratio"] = 1.2
+        out["bf16"] = _bf16_part(images, actions, collided, warmup, max(3, repeats // 4))
         return out
     finally:
         torch.set_num_threads(threads)
