@@ -51,11 +51,15 @@ class EncoderPosterior:
         name: The registered name (set by ``register_encoder``).
         needs_vae: Whether it reads the VAE (``False`` only for ``none``).
         stochastic: Whether its z differ between samples (decides the default decision rule).
+        record_option: The option naming a folder where it writes its own record (``out_dir``
+            for ``mcmc``: arviz InferenceData), or None. ``ppl-ood predict`` gives one folder
+            per batch there.
     """
 
     name: ClassVar[str] = ""
     needs_vae: ClassVar[bool] = True
     stochastic: ClassVar[bool] = True
+    record_option: ClassVar[str | None] = None
 
     def __init__(self, **options: Any) -> None:
         if options:
@@ -113,6 +117,8 @@ class MCMCEncoder(EncoderPosterior):
     Options are those of :func:`~ppl_ood.inference.mcmc.mcmc_encoder_posterior` except
     ``num_samples`` (the predictive's S): ``warmup_steps``, ``num_chains``, ``out_dir``, ...
     """
+
+    record_option = "out_dir"
 
     def __init__(self, **options: Any) -> None:
         import inspect

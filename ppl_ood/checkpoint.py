@@ -46,6 +46,11 @@ def package_versions() -> dict[str, str | None]:
     return out
 
 
+def checkpoint_sha256(path: str | Path) -> str:
+    """SHA-256 of a checkpoint folder's weights file (``model.safetensors``)."""
+    return sha256_file(Path(path) / TENSOR_FILE)
+
+
 def provenance(paths: list[str | Path] | None = None, **extra: Any) -> dict:
     """Data provenance: each path with its SHA-256 (``None`` if the file is missing)."""
     files = []

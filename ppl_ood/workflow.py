@@ -89,28 +89,6 @@ def read_rows(files: list[str], indices: list[int]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([getattr(p, k) for p in parts]) for k in keys}
 
 
-def read_attribution(files: list[str], indices: list[int]) -> dict[str, np.ndarray]:
-    """``hit_kind``, ``hit_index``, ``hit_step`` (N,) at ``indices`` of the concatenated files.
-
-    Only those datasets are read. Empty when a file has no crash attribution (schema 1).
-    """
-    from ppl_ood.data.storage import ATTRIBUTION, open_motions
-
-    idx = np.asarray(indices, dtype=np.int64)
-    parts: dict[str, list] = {k: [] for k in ATTRIBUTION}
-    start = 0
-    for f in files:
-        with open_motions(f) as h:
-            n = int(h["images"].shape[0])
-            if any(k not in h for k in ATTRIBUTION):
-                return {}
-            local = idx[(idx >= start) & (idx < start + n)] - start
-            for k in ATTRIBUTION:
-                parts[k].append(np.asarray(h[k][local]) if len(local) else h[k][:0])
-        start += n
-    return {k: np.concatenate(v) for k, v in parts.items()}
-
-
 def reconstruct(vae, images, seed: int, chunk: int = 1024):
     """One sampled VAE reconstruction x ~ p(x | z), z ~ q(z | x*) of every image (seeded).
 
@@ -169,8 +147,7 @@ def train_from_files(
     """
     import pyro
 
-    from ppl_ood.checkpoint import TENSOR_FILE, provenance
-    from ppl_ood.config import sha256_file
+    from ppl_ood.checkpoint import checkpoint_sha256, provenance
     from ppl_ood.inference.svi import train_family, train_vae
     from ppl_ood.models.vae import VAE
 
@@ -183,7 +160,7 @@ def train_from_files(
         vae = load_vae(recon_vae)
         train.images = reconstruct(vae, train.images, seed=cfg.seed)
         val.images = reconstruct(vae, val.images, seed=cfg.seed + 1)
-        prov["recon_of_sha256"] = sha256_file(Path(recon_vae) / TENSOR_FILE)
+        prov["recon_of_sha256"] = checkpoint_sha256(recon_vae)
     if isinstance(model, VAE):
         return train_vae(model, train, val, cfg, out_dir=out, resume=resume, provenance=prov)
     pyro.set_rng_seed(cfg.seed)

@@ -63,6 +63,8 @@ def plugins_of(argv: Sequence[str]) -> list[str]:
 
 
 def positive(value: int | None, arg: str) -> None:
-    """Refuse a value below 1 (``None`` passes), naming the option."""
-    if value is not None and value < 1:
-        raise ValueError(f"{arg}: must be a positive integer, got {value}")
+    """:func:`ppl_ood.data.checks.check_positive` for an option that may be left out (None)."""
+    from ppl_ood.data.checks import check_positive
+
+    if value is not None:
+        check_positive(value, arg)

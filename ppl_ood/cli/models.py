@@ -232,9 +232,9 @@ def _predict(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     record_dir = args.out.with_suffix(f".{encoder.name}")
     # An encoder that writes a record (mcmc: arviz InferenceData) writes one per batch.
-    per_batch = None
-    if "out_dir" in _encoder_parameters(encoder):
-        per_batch = lambda k: {"out_dir": record_dir / f"chunk_{k:03d}"}  # noqa: E731
+    per_batch, key = None, encoder.record_option
+    if key is not None:
+        per_batch = lambda k: {key: record_dir / f"chunk_{k:03d}"}  # noqa: E731
     pred = predict_motions(
         vae, fam, motions.images, motions.actions, encoder=encoder.name, num_samples=args.samples,
         ttc=ttc.value, seed=args.seed, batch=args.batch_size, decode=decode.value,
@@ -283,14 +283,3 @@ def _predict(args: argparse.Namespace) -> int:
     write_text_atomic(args.out, json.dumps(out, indent=1))
     print(f"ppl-ood predict: wrote {n} motions to {args.out}", file=sys.stderr)
     return 0
-
-
-def _encoder_parameters(encoder) -> list[str]:
-    """The options an encoder instance accepts (those of its MCMC function for ``mcmc``)."""
-    import inspect
-
-    from ppl_ood.inference.mcmc import mcmc_encoder_posterior
-
-    if encoder.name == "mcmc":
-        return list(inspect.signature(mcmc_encoder_posterior).parameters)
-    return list(inspect.signature(type(encoder).__init__).parameters)

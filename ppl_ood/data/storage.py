@@ -35,6 +35,7 @@ import numpy as np
 from ppl_ood.config import sha256_file as file_sha256  # noqa: F401  (re-exported)
 from ppl_ood.sim.car import HORIZON, IMAGE_SHAPE
 from ppl_ood.sim.scenarios import OBJECT_KEYS
+from ppl_ood.task import CRASH_STEP_2S
 
 SCHEMA_VERSION = 2
 """Version of the layout above; bump it when a dataset or a required attribute changes."""
@@ -306,8 +307,6 @@ def crash_shares(path: str | Path) -> dict[str, float] | None:
 
     Returns ``None`` for a version-1 file (no attribution) and ``{}`` when nothing crashes.
     """
-    from ppl_ood.task import CRASH_STEP_2S
-
     with open_motions(path) as f:
         if "hit_kind" not in f:
             return None

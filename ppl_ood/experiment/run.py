@@ -245,7 +245,8 @@ class Run(RunLayout):
         t0 = time.perf_counter()
         for env in c.drive_envs:
             path = self.drive_file(env)
-            from ppl_ood.experiment.tasks import checkpoint_sha256, stored_request
+            from ppl_ood.checkpoint import checkpoint_sha256
+            from ppl_ood.experiment.tasks import stored_request
 
             request = {
                 "env": env,

@@ -16,12 +16,12 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any
 
 import h5py
 import numpy as np
 
 from ppl_ood.atomic import atomic_path
+from ppl_ood.checkpoint import checkpoint_sha256
 
 #: The keys of a training spec that define the checkpoint (compared before skipping).
 _TRAIN_IGNORED = ("progress",)
@@ -59,14 +59,6 @@ def read_result(path: str | Path) -> dict[str, np.ndarray]:
 #: is still recognised and a remade checkpoint or data file is not.
 _DATA_KEYS = ("files", "train_files")
 _CHECKPOINT_KEYS = ("predictor", "vae")
-
-
-def checkpoint_sha256(path: str | Path) -> str:
-    """SHA-256 of a checkpoint folder's weights file (``model.safetensors``)."""
-    from ppl_ood.checkpoint import TENSOR_FILE
-    from ppl_ood.config import sha256_file
-
-    return sha256_file(Path(path) / TENSOR_FILE)
 
 
 def _request(spec: dict) -> dict:
@@ -191,6 +183,41 @@ def train_task(spec: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------- prediction
+def _start(spec: dict) -> float:
+    """What every prediction task does first: import the plugins, one torch thread; t0."""
+    import torch
+
+    from ppl_ood.registry import load_plugins
+
+    load_plugins(spec.get("plugins", []), "plugins")
+    torch.set_num_threads(1)
+    return time.perf_counter()
+
+
+def _motions(spec: dict):
+    """The spec's motions (torch ``Motions``) and the per-motion arrays every result stores.
+
+    The files are read once: the stored ``collided`` labels, the motion ``index`` and, where the
+    data has it, the crash attribution (``hit_kind``, ``hit_index``, ``hit_step``).
+    """
+    from ppl_ood.data.loader import Motions
+    from ppl_ood.data.storage import ATTRIBUTION
+    from ppl_ood.workflow import read_rows
+
+    r = read_rows(spec["files"], spec["indices"])
+    m = Motions.from_arrays(r["images"], r["actions"], r["collided"], r["env"])
+    stored = {"index": np.asarray(spec["indices"], dtype=np.int64)}
+    stored["collided"] = np.asarray(r["collided"], dtype=np.uint8)
+    stored |= {k: r[k] for k in ATTRIBUTION if k in r}  # what each crash hit
+    return m, stored
+
+
+def _finish(spec: dict, arrays: dict, t0: float) -> dict:
+    seconds = time.perf_counter() - t0
+    write_result(Path(spec["out"]), arrays, _request(spec), seconds)
+    return {"out": spec["out"], "skipped": False, "seconds": seconds}
+
+
 def predict_task(spec: dict) -> dict:
     """Posterior-predictive time to collision for the motions ``spec["indices"]`` of ``files``.
 
@@ -201,22 +228,16 @@ def predict_task(spec: dict) -> dict:
     """
     if _done(spec):
         return {"out": spec["out"], "skipped": True}
-    import torch
-
     from ppl_ood.inference.batched import predict_motions
     from ppl_ood.inference.encoders import get_encoder
     from ppl_ood.models.io import load_family, load_vae
-    from ppl_ood.registry import load_plugins
-    from ppl_ood.workflow import load_rows, read_attribution
 
-    load_plugins(spec.get("plugins", []), "plugins")
-    torch.set_num_threads(1)
-    t0 = time.perf_counter()
+    t0 = _start(spec)
     fam = load_family(spec["predictor"])
     options = spec.get("encoder_options") or {}
     needs_vae = get_encoder(spec["encoder"], "encoder", **options).needs_vae
     vae = load_vae(spec["vae"]) if needs_vae else None
-    m = load_rows(spec["files"], spec["indices"])
+    m, stored = _motions(spec)
     pred = predict_motions(
         vae,
         fam,
@@ -230,13 +251,7 @@ def predict_task(spec: dict) -> dict:
         decode=spec.get("decode", "sample"),
         encoder_options=options,
     )
-    arrays = pred.arrays()
-    arrays["index"] = np.asarray(spec["indices"], dtype=np.int64)
-    arrays["collided"] = m.collided.numpy().astype(np.uint8)
-    arrays |= read_attribution(spec["files"], spec["indices"])  # what each crash hit
-    seconds = time.perf_counter() - t0
-    write_result(Path(spec["out"]), arrays, _request(spec), seconds)
-    return {"out": spec["out"], "skipped": False, "seconds": seconds}
+    return _finish(spec, pred.arrays() | stored, t0)
 
 
 def nll_task(spec: dict) -> dict:
@@ -249,23 +264,14 @@ def nll_task(spec: dict) -> dict:
     import torch
 
     from ppl_ood.models.io import load_vae
-    from ppl_ood.registry import load_plugins
-    from ppl_ood.workflow import load_rows, read_attribution
 
-    load_plugins(spec.get("plugins", []), "plugins")
-    torch.set_num_threads(1)
-    t0 = time.perf_counter()
+    t0 = _start(spec)
     vae = load_vae(spec["vae"])
-    m = load_rows(spec["files"], spec["indices"])
+    m, stored = _motions(spec)
     with torch.no_grad(), torch.random.fork_rng(devices=[]):
         torch.manual_seed(spec["seed"])
         nll = vae.nll(m.images, num_samples=spec["nll_samples"]).numpy()  # (N,)
-    arrays: dict[str, Any] = {"index": np.asarray(spec["indices"], dtype=np.int64), "nll": nll}
-    arrays["collided"] = m.collided.numpy().astype(np.uint8)
-    arrays |= read_attribution(spec["files"], spec["indices"])
-    seconds = time.perf_counter() - t0
-    write_result(Path(spec["out"]), arrays, _request(spec), seconds)
-    return {"out": spec["out"], "skipped": False, "seconds": seconds}
+    return _finish(spec, {"nll": nll} | stored, t0)
 
 
 def run_task(kind: str, spec: dict) -> dict:
