@@ -64,6 +64,7 @@ def predict_motions(
     encoder_options: dict | None = None,
     batch_options: Callable[[int], dict] | None = None,
     progress: bool = False,
+    precision: str = "fp32",
 ) -> MotionPredictions:
     """Posterior-predictive time to collision for every motion, in batches.
 
@@ -82,6 +83,8 @@ def predict_motions(
         batch_options: ``k -> dict`` of extra encoder options for batch ``k`` (e.g. the folder
             where batch ``k``'s MCMC record goes).
         progress: Show a tqdm bar.
+        precision: ``fp32`` or ``bf16`` (see
+            :func:`~ppl_ood.inference.predictive.posterior_predictive`).
 
     Returns:
         The :class:`MotionPredictions`.
@@ -110,6 +113,7 @@ def predict_motions(
             decode=decode,
             weight_draws=draws,
             encoder_options=opts,
+            precision=precision,
         )
         cols["ttc_mean"].append(res.ttc_mean.numpy())  # (b,)
         cols["ttc_std"].append(res.ttc_std.numpy())  # (b,)

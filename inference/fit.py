@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 
 from ppl_ood.checkpoint import META_FILE, load_checkpoint, save_checkpoint
 from ppl_ood.inference.optim import FusedAdam
+from ppl_ood.inference.precision import autocast
 from ppl_ood.inference.records import TrainConfig, TrainRecord
 
 RESUME_DIR = "resume"
@@ -167,6 +168,7 @@ def fit_svi(
     else:
         pyro.set_rng_seed(cfg.seed)
     record = run.record
+    device = arrays[0].device.type
     t0, seconds0 = time.perf_counter(), record.seconds
     steps_per_epoch = -(-n // cfg.batch_size)
     bar = tqdm(
@@ -181,7 +183,7 @@ def fit_svi(
         perm = torch.randperm(n, generator=g)
         order = index[perm] if index is not None else perm  # (N,)
         total = 0.0
-        with pyro.validation_enabled(cfg.pyro_validation):
+        with pyro.validation_enabled(cfg.pyro_validation), autocast(cfg.precision, device):
             for b0 in range(0, n, cfg.batch_size):
                 idx = order[b0 : b0 + cfg.batch_size]
                 total += svi.step(*(rows(a, idx) for a in arrays), num_data=n)

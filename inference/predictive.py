@@ -46,6 +46,7 @@ from torch import Tensor
 from ppl_ood.config import choose
 from ppl_ood.evaluation.ttc import TTCMethod, time_to_collision
 from ppl_ood.inference.encoders import EncoderPosterior, get_encoder
+from ppl_ood.inference.precision import autocast, precision_of
 from ppl_ood.models.families.base import WEIGHT_SITE
 from ppl_ood.models.joint import DecodeMode, amortized_guide, joint_model
 from ppl_ood.models.validate import validate_batch, validate_num_samples
@@ -151,6 +152,7 @@ def posterior_predictive(
     decode: DecodeMode | str = DecodeMode.SAMPLE,
     chunk: int = 2048,
     weight_draws: Tensor | None = None,
+    precision: str = "fp32",
 ) -> PredictiveResult:
     """Sample the posterior predictive of eq. ``our_integral`` and the time to collision.
 
@@ -174,6 +176,9 @@ def posterior_predictive(
             ``fam.sample_weight_draws(S)`` per call). A deployed robot can draw them once: each
             decision stays an unbiased S-sample estimate, and drawing 100 Bayes-by-backprop
             weight vectors (29 M normals) costs more than the rest of a decision.
+        precision: ``fp32`` or ``bf16``: the arithmetic of the decoder and predictor passes
+            (:func:`~ppl_ood.inference.precision.autocast`); the encoder's own sampler (MCMC)
+            and the time to collision stay fp32.
 
     Returns:
         A :class:`PredictiveResult`.
@@ -212,7 +217,7 @@ def posterior_predictive(
     # The inputs were validated above; Pyro's and torch's per-distribution argument checks would
     # re-scan every (S, B, 3, 36, 64) pixel tensor and the (S, P) weight draws on each query
     # (measured: about 10 % of one decision).
-    with pyro.validation_enabled(False):
+    with pyro.validation_enabled(False), autocast(precision, images.device.type):
         for start in range(0, images.shape[0], max(1, step)):
             sl = slice(start, start + step)
             args = (vae, fam, images[sl], actions[sl], num_samples, None, decode)
@@ -242,6 +247,7 @@ def posterior_predictive(
         "decode": decode.value,
         "seed": seed,
         "family": getattr(fam, "family_name", type(fam).__name__),
+        "precision": precision_of(precision).value,
     }
     return PredictiveResult(
         probs=probs,

@@ -13,6 +13,8 @@ import math
 import operator
 from dataclasses import dataclass, field
 
+from ppl_ood.inference.precision import precision_of
+
 
 @dataclass
 class TrainConfig:
@@ -30,6 +32,8 @@ class TrainConfig:
         nll_samples: VAE only: importance samples ``K`` of the validation NLL reported once
             training ends (:attr:`TrainRecord.val_nll`).
         pyro_validation: Keep Pyro's distribution checks on in the hot loop (slower).
+        precision: ``"fp32"`` (default) or ``"bf16"``: the arithmetic of the training steps
+            (:class:`~ppl_ood.inference.precision.Precision`; validation passes stay fp32).
         progress: Show tqdm progress bars.
 
     Raises:
@@ -47,6 +51,7 @@ class TrainConfig:
     val_batch_size: int = 512
     nll_samples: int = 16
     pyro_validation: bool = False
+    precision: str = "fp32"
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -61,6 +66,7 @@ class TrainConfig:
         p = self.patience
         if p is not None and (isinstance(p, bool) or not isinstance(p, int) or p < 1):
             raise ValueError(f"patience: must be a positive integer or None, got {p!r}")
+        self.precision = precision_of(self.precision).value
         try:
             self.seed = operator.index(self.seed)  # int or numpy integer
         except TypeError:

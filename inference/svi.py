@@ -26,6 +26,7 @@ Every name of the training API is importable from here: :class:`TrainConfig`,
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -121,6 +122,12 @@ def train_vae(
     """
     (x_train,) = _arrays(train, "train", with_labels=False)
     (x_val,) = _arrays(val, "val", with_labels=False)
+    if cfg.precision != "fp32":
+        warnings.warn(
+            f"precision={cfg.precision!r}: VAE training under bf16 autocast diverged on the "
+            "textures data (docs/models.md, 'Precision'); prefer precision='fp32'",
+            stacklevel=2,
+        )
     vae.train()
     record = fit_svi(
         vae,

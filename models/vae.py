@@ -74,7 +74,8 @@ class _Encoder(nn.Module):
         h = F.relu(self.conv1(x))  # (B, 32, 18, 32)
         h = F.relu(self.conv2(h))  # (B, 64, 9, 16)
         h = F.relu(self.conv3(h))  # (B, 128, 5, 8)
-        loc, raw = self.fc(h.flatten(1)).chunk(2, dim=-1)  # (B, L) each
+        # fp32 from here on under bf16 autocast: the posterior's scale needs its precision
+        loc, raw = self.fc(h.flatten(1)).float().chunk(2, dim=-1)  # (B, L) each
         return loc, F.softplus(raw) + 1e-4
 
 
@@ -204,7 +205,9 @@ class VAE(nn.Module):
 
     def _params(self, z: Tensor) -> tuple[Tensor, Tensor | None]:
         """Raw decoder output ``(..., 3, 36, 64)`` and the log-scale (``None`` without one)."""
-        raw = self.decoder(z)  # (..., 3 or 6, 36, 64)
+        # fp32 under bf16 autocast: a bf16 location (8 mantissa bits) is coarser than a pixel
+        # level (1/255), which breaks the discretized likelihood once the scale is small
+        raw = self.decoder(z).float()  # (..., 3 or 6, 36, 64)
         if self.log_scale is None:
             return raw, None
         if not self._per_pixel:

@@ -14,7 +14,8 @@ This script measures, on one thread and in one run:
   matmuls and convolutions, the operations that dominate);
 * the machine's fp32 matmul rate (a 1024^3 matmul loop) and the achieved fraction of it
   (target >= 50 %);
-* the same decision under bf16 autocast: its speed-up, and how often the intervention decision
+* the same decision under bf16 autocast (``precision="bf16"``, the ``--precision`` option):
+  its speed-up, and how often the intervention decision
   changes over a set of images and betas, next to how often it changes between two fp32 runs with
   different seeds (the Monte Carlo noise floor of a 100-sample decision);
 * a plain-PyTorch version of the same computation, to show the Pyro query's overhead.
@@ -130,16 +131,16 @@ def _time_variant(vae, fam, x, a, num_samples, repeats, cached: bool, peak: floa
     """FLOPs and best time of one decision, fp32 and bf16 autocast."""
     draws = fam.sample_weight_draws(num_samples) if cached else None
 
-    def decide():
+    def decide(precision="fp32"):
         res = posterior_predictive(
-            vae, fam, x, a, num_samples=num_samples, seed=0, weight_draws=draws
-        )
+            vae, fam, x, a, num_samples=num_samples, seed=0, weight_draws=draws,
+            precision=precision,
+        )  # fmt: skip
         return res.ttc_mean, res.ttc_std
 
     flops = count_flops(decide)
     t32 = best_time(decide, repeats)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        t16 = best_time(decide, repeats)
+    t16 = best_time(lambda: decide("bf16"), repeats)  # the --precision bf16 option
     return {
         "gflop": flops / 1e9,
         "seconds_fp32": t32,
@@ -155,10 +156,10 @@ def _decision_changes(vae, fam, images, actions, num_samples) -> dict:
     draws = fam.sample_weight_draws(num_samples)
 
     def masks(seed: int, bf16: bool) -> np.ndarray:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            res = posterior_predictive(
-                vae, fam, images, actions, num_samples=num_samples, seed=seed, weight_draws=draws
-            )
+        res = posterior_predictive(
+            vae, fam, images, actions, num_samples=num_samples, seed=seed, weight_draws=draws,
+            precision="bf16" if bf16 else "fp32",
+        )  # fmt: skip
         mean, std = res.ttc_mean.float().numpy(), res.ttc_std.float().numpy()
         return get_rule("uncertainty").intervene(np.asarray(BETAS), ttc_mean=mean, ttc_std=std)
 

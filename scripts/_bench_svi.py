@@ -16,7 +16,8 @@ not part of ``max_ratio``).
 ``torch.autocast("cpu", dtype=torch.bfloat16)``, timed interleaved in this run (``speedup`` =
 fp32 time / bf16 time), and how far the loss moves: ``loss_rel_diff`` is
 |loss_bf16 - loss_fp32| / |loss_fp32| of one ELBO evaluation at the same parameters and seed.
-Whether bf16 is "equal within tolerance" is read off these numbers; no option uses it yet.
+The steps run under :func:`ppl_ood.inference.precision.autocast`, what ``--precision bf16``
+uses in training (weights, optimiser state and validation stay fp32).
 
 ``run(tiny=True)`` uses a smaller batch and fewer repeats (< 20 s, for the test suite).
 """
@@ -165,6 +166,7 @@ def _median_times(fns: dict, warmup: int, repeats: int) -> dict[str, float]:
 
 def _bf16_part(images, actions, collided, warmup: int, repeats: int) -> dict:
     """fp32 vs bf16-autocast SVI steps (VAE and every family): speed-up and loss change."""
+    from ppl_ood.inference.precision import autocast
     from ppl_ood.models.elbo import MeanField_ELBO
     from ppl_ood.models.vae import VAE
 
@@ -172,15 +174,13 @@ def _bf16_part(images, actions, collided, warmup: int, repeats: int) -> dict:
         svi = pyro.infer.SVI(model, guide, FusedAdam({"lr": 1e-3}), elbo)
 
         def step(bf16):
-            with pyro.validation_enabled(False), torch.autocast(
-                "cpu", dtype=torch.bfloat16, enabled=bf16
-            ):
+            with pyro.validation_enabled(False), autocast("bf16" if bf16 else "fp32"):
                 return svi.step(*args, **kwargs)
 
         def loss(bf16):
             torch.manual_seed(7)
-            with torch.no_grad(), pyro.validation_enabled(False), torch.autocast(
-                "cpu", dtype=torch.bfloat16, enabled=bf16
+            with torch.no_grad(), pyro.validation_enabled(False), autocast(
+                "bf16" if bf16 else "fp32"
             ):
                 return float(elbo.loss(model, guide, *args, **kwargs))
 

@@ -94,12 +94,22 @@ def test_builtin_experiments_and_presets_load():
         ({"drive_envs": ["moon"]}, "moon"),
         ({"ttc": "soon"}, "ttc"),
         ({"samples": 1}, "samples"),
+        ({"precision": "fp16"}, r"precision: unknown name 'fp16'; valid names are: bf16, fp32"),
         ({"recon_families": ["bbb"], "families": ["deterministic"]}, "recon_families"),
     ],
 )
 def test_bad_settings_name_the_key(overrides, message):
     with pytest.raises(ValueError, match=message):
         load_experiment("textures", "quick", overrides)
+
+
+def test_precision_reaches_the_task_specs_only_when_bf16(tmp_path):
+    """fp32 specs carry no key, so run folders made before the option still match."""
+    for precision in ("fp32", "bf16"):
+        cfg = load_experiment("obstacles", "quick", {**TINY, "precision": precision})
+        run = Run(cfg, tmp_path / precision)
+        spec = run._train_spec(0, "vae", 1)
+        assert spec.get("precision") == (None if precision == "fp32" else "bf16")
 
 
 def test_unknown_experiment_and_preset_list_the_valid_ones(tmp_path):

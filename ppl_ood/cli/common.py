@@ -1,4 +1,7 @@
-"""Options and checks that several sub-commands share (``--scenarios-dir``, ``--plugin``)."""
+"""Options and checks that several sub-commands share.
+
+``--scenarios-dir``, ``--plugin`` and ``--precision``.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +13,22 @@ PLUGIN_HELP = (
     "import MODULE first, so that the families, encoders, likelihoods and rules it registers "
     "can be named (repeatable; a module file in the current folder or on PYTHONPATH)"
 )
+
+
+PRECISIONS = ("fp32", "bf16")
+"""The values of ``--precision`` (:class:`ppl_ood.inference.precision.Precision`)."""
+
+
+def add_precision(p: argparse.ArgumentParser, default: str | None = "fp32") -> None:
+    """Add ``--precision fp32|bf16`` to ``p`` (``default`` None: the experiment file's)."""
+    said = "the experiment's, fp32 unless it says" if default is None else default
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=default,
+        help=f"arithmetic of the network passes: fp32, or bf16 autocast (faster on CPUs with "
+        f"AMX/AVX512-BF16 and on GPUs; default {said})",
+    )
 
 
 def add_scenarios_dir(p: argparse.ArgumentParser) -> None:

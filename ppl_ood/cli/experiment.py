@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from ppl_ood.cli.common import add_scenarios_dir
+from ppl_ood.cli.common import add_precision, add_scenarios_dir
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -33,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--list", action="store_true", help="list the builtin experiments and exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_scenarios_dir(p)
+    add_precision(p, default=None)
     p.set_defaults(handler=_reproduce)
 
 
@@ -51,6 +52,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         args.preset,
         scenarios_dirs=args.scenarios_dir,
         plugins=getattr(args, "plugin", []),  # worker processes import them as well
+        overrides=None if args.precision is None else {"precision": args.precision},
     )
     t0 = time.perf_counter()
     reproduce(cfg, args.out, seeds=args.seeds, workers=args.workers, progress=not args.no_progress)

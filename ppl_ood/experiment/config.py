@@ -104,6 +104,8 @@ class ExperimentConfig:
         drive_envs: Environments of the drive figure (empty: no drive figure).
         drive_steps: Decisions per drive.
         plugins: Modules imported first (user code registering its parts).
+        precision: ``fp32`` (default) or ``bf16``: the arithmetic of training and prediction
+            (:class:`~ppl_ood.inference.precision.Precision`; ``reproduce --precision``).
         vae: The ``[vae]`` table, resolved (:data:`VAE_DEFAULTS` filled in).
         family_options: ``[families.<name>]`` tables: constructor options and ``rule``.
         encoder_options: ``[encoders.<name>]`` tables: ``families``, ``motions``, ``batch`` and
@@ -141,6 +143,7 @@ class ExperimentConfig:
     drive_envs: tuple[str, ...] = ()
     drive_steps: int = 0
     plugins: tuple[str, ...] = ()
+    precision: str = "fp32"
     vae: dict = field(default_factory=dict)
     family_options: dict = field(default_factory=dict)
     encoder_options: dict = field(default_factory=dict)

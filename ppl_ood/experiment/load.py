@@ -199,6 +199,7 @@ def validate_parts(cfg: ExperimentConfig, where: str) -> None:
     """Every named family, encoder, rule, likelihood and option is registered and accepted."""
     from ppl_ood.evaluation.ttc import TTCMethod
     from ppl_ood.inference.encoders import get_encoder
+    from ppl_ood.inference.precision import precision_of
     from ppl_ood.models.families import family_options
     from ppl_ood.models.joint import DecodeMode
     from ppl_ood.models.pixel_likelihood import PixelScale, get_likelihood
@@ -242,6 +243,7 @@ def validate_parts(cfg: ExperimentConfig, where: str) -> None:
     choose(PixelScale, cfg.vae["pixel_scale"], f"{where}: [vae] pixel_scale")
     choose(DecodeMode, cfg.vae["decode"], f"{where}: [vae] decode")
     choose(TTCMethod, cfg.ttc, f"{where}: ttc")
+    precision_of(cfg.precision, f"{where}: precision")
 
 
 def validate(cfg: ExperimentConfig) -> None:

@@ -106,6 +106,14 @@ class Run(RunLayout):
         )
         self.record_time("data", time.perf_counter() - t0)
 
+    def _precision(self) -> dict:
+        """``{"precision": ...}`` for a task spec; empty for fp32.
+
+        Run folders made before the option existed (all fp32) so still match their requests.
+        """
+        p = self.cfg.precision
+        return {} if p == "fp32" else {"precision": p}
+
     def _train_spec(self, seed: int, model: str, epochs: int, **extra) -> dict:
         c = self.cfg
         return {
@@ -119,6 +127,7 @@ class Run(RunLayout):
             "val_fraction": c.val_fraction,
             "plugins": list(c.plugins),
             "progress": False,
+            **self._precision(),
             **extra,
         }
 
@@ -214,7 +223,7 @@ class Run(RunLayout):
         for eval_set in c.eval_sets:
             files, idx = self.eval_indices(eval_set, seed)
             base = {"files": files, "samples": c.samples, "ttc": c.ttc, "seed": seed}
-            base |= {"decode": c.vae["decode"], "plugins": list(c.plugins)}
+            base |= {"decode": c.vae["decode"], "plugins": list(c.plugins), **self._precision()}
             for row in [*self.subset_rows(), *self.rows()]:
                 tasks.append(("predict", self._predict_spec(seed, row, base, idx, eval_set)))
             nll = {
