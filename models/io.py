@@ -101,6 +101,11 @@ def load_family(out_dir: str | Path) -> Any:
             f"checkpoint: {out_dir} holds a family named {meta.get('family')!r}, which is not "
             f"registered here. {e}"
         ) from None
+    if not isinstance(meta.get("family_meta"), dict):
+        raise CheckpointError(
+            f"checkpoint: {out_dir}/meta.json has no 'family_meta' table (the family's "
+            "options); the file was edited or cut short: re-train or restore it"
+        )
     try:
         return cls.from_state(tensors, meta["family_meta"])
     except (KeyError, TypeError, ValueError) as e:

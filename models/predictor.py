@@ -32,6 +32,11 @@ from ppl_ood.models.validate import HORIZON, IMAGE_CHW
 DROPOUT_LAYERS: tuple[str, ...] = ("fc", "init", "head1", "head2")
 
 
+MAX_WIDTH = 8192
+"""Largest width a predictor's layer may have (a hand-edited config beyond it is refused
+before any weight is allocated)."""
+
+
 class CollisionPredictor(nn.Module):
     """Image + action sequence -> per-step collision logits ``(B, 16)``.
 
@@ -56,6 +61,14 @@ class CollisionPredictor(nn.Module):
         image_shape: tuple[int, int, int] = IMAGE_CHW,
     ) -> None:
         super().__init__()
+        widths = {"feature_dim": feature_dim, "embed_dim": embed_dim, "hidden_dim": hidden_dim,
+                  "head_dim": head_dim, "horizon": horizon}  # fmt: skip
+        widths |= {f"channels[{i}]": c for i, c in enumerate(channels)}
+        for key, v in widths.items():  # checked before any weight is allocated
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_WIDTH:
+                raise ValueError(f"{key}: must be an integer in [1, {MAX_WIDTH}], got {v!r}")
+        if len(channels) != 4:
+            raise ValueError(f"channels: expected four filter counts, got {channels!r}")
         self.channels = tuple(int(c) for c in channels)
         self.feature_dim, self.embed_dim = int(feature_dim), int(embed_dim)
         self.hidden_dim, self.head_dim = int(hidden_dim), int(head_dim)

@@ -160,7 +160,13 @@ def load_checkpoint(path_dir: str | Path) -> tuple[dict, dict]:
 
     d = _dir_of(path_dir)
     meta = read_metadata(d)
-    tensor_path = d / meta.get("tensor_file", TENSOR_FILE)
+    name = meta.get("tensor_file", TENSOR_FILE)
+    if not isinstance(name, str) or Path(name).name != name or name in ("", ".", ".."):
+        raise CheckpointError(
+            f"checkpoint: {d / META_FILE} names the tensor file {name!r}, which is not a file "
+            "name inside the checkpoint folder; refusing to read outside it"
+        )
+    tensor_path = d / name
     if not tensor_path.is_file():
         raise FileNotFoundError(f"checkpoint: tensor file {tensor_path} is missing")
     manifest = meta.get("tensors")

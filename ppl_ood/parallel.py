@@ -16,7 +16,27 @@ from typing import Any
 from tqdm.auto import tqdm
 
 
+def _die_with_parent() -> None:
+    """Linux: have the kernel send this worker SIGTERM when the process that started it dies.
+
+    Without it, a killed ``reproduce`` (SIGTERM, SIGKILL) leaves its workers running and
+    writing into the run folder (seen on this project's machine); a rerun would then race them.
+    """
+    import ctypes
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # pragma: no cover - best effort only
+        pass
+
+
 def _init_worker(num_threads: int) -> None:
+    _die_with_parent()
     # One BLAS/torch thread per worker: two processes that each spin two threads on a
     # two-core machine are 2-4x slower than one thread each (measured on this project's machines).
     os.environ["OMP_NUM_THREADS"] = str(num_threads)

@@ -123,6 +123,8 @@ def train_from_files(
     recon_vae: str | Path | None = None,
     resume: bool = False,
     workers: int = 1,
+    force_resume: bool = False,
+    restart_on_mismatch: bool = False,
 ) -> Any:
     """Train ``model`` (the VAE or a family) on the motions of ``files`` into checkpoint ``out``.
 
@@ -139,11 +141,19 @@ def train_from_files(
         cfg: A :class:`~ppl_ood.inference.records.TrainConfig`.
         val_fraction: Held-out share for early stopping.
         recon_vae: A VAE checkpoint folder, or ``None``.
-        resume: Continue an interrupted run in ``out``.
+        resume: Continue an interrupted run in ``out`` (refused when it was started with other
+            settings or data, see :func:`check_resume`).
         workers: Processes for ensemble members.
+        force_resume: Continue even so (the checkpoint then mixes two runs' epochs).
+        restart_on_mismatch: Instead of refusing, drop the other run's resume state and start
+            over (what an experiment stage wants).
 
     Returns:
         The :class:`~ppl_ood.inference.records.TrainRecord`.
+
+    Raises:
+        ValueError: If a file is given twice (by path or by content), or ``resume`` would
+            continue a run of other settings.
     """
     import pyro
 
@@ -152,8 +162,11 @@ def train_from_files(
     from ppl_ood.models.vae import VAE
 
     files = [str(f) for f in files]
-    train, val = load_rows(files).split(val_fraction, seed=cfg.seed)
     prov = provenance(files)
+    refuse_duplicates(prov["files"])
+    check_resume(out, resume, _resume_request(model, cfg, prov, val_fraction, recon_vae),
+                 force=force_resume, restart=restart_on_mismatch)  # fmt: skip
+    train, val = load_rows(files).split(val_fraction, seed=cfg.seed)
     if recon_vae:
         from ppl_ood.models.io import load_vae
 
@@ -167,3 +180,93 @@ def train_from_files(
     return train_family(
         model, train, val, cfg, out_dir=out, workers=workers, resume=resume, provenance=prov
     )
+
+
+#: The file in a checkpoint folder that says what its (possibly unfinished) training run was.
+REQUEST_FILE = "train_request.json"
+
+
+def _resume_request(model: Any, cfg: Any, prov: dict, val_fraction: float, recon_vae) -> dict:
+    from ppl_ood.checkpoint import checkpoint_sha256
+
+    train_config = {k: v for k, v in cfg.to_dict().items() if k != "progress"}
+    return {
+        "model": model.config() if hasattr(model, "config") else type(model).__name__,
+        "train_config": train_config,
+        "data_sha256": [f["sha256"] for f in prov["files"]],
+        "val_fraction": val_fraction,
+        "recon_of_sha256": checkpoint_sha256(recon_vae) if recon_vae else None,
+    }
+
+
+def refuse_duplicates(files: list[dict]) -> None:
+    """Refuse a motions file given twice, by real path or by content (SHA-256).
+
+    Args:
+        files: ``[{"path": ..., "sha256": ...}, ...]`` (:func:`~ppl_ood.checkpoint.provenance`).
+
+    Raises:
+        ValueError: Naming both paths: the same motions would be in training and validation.
+    """
+    seen: dict[str, str] = {}
+    for f in files:
+        for key in (str(Path(f["path"]).resolve()), f["sha256"]):
+            if key is None:
+                continue
+            if key in seen:
+                raise ValueError(
+                    f"--data: {f['path']} and {seen[key]} are the same file (by path or by "
+                    "content); give each motions file once, or validation motions would also "
+                    "train"
+                )
+            seen[key] = f["path"]
+
+
+def check_resume(
+    out: str | Path, resume: bool, request: dict, force: bool = False, restart: bool = False
+) -> None:
+    """Refuse to resume a run of other settings; record this run's request in ``out``.
+
+    The request (model options, training settings, data checksums, validation share, the VAE
+    of a recon-trained predictor) is written to ``out/train_request.json`` before training. A
+    resumed call compares it with the stored one and names what differs.
+
+    Raises:
+        ValueError: On a difference, unless ``force`` (``--force-resume``: continue) or
+            ``restart`` (remove the other run's resume state and start over).
+    """
+    import json
+    import shutil
+
+    from ppl_ood.atomic import write_json_atomic
+    from ppl_ood.inference.fit import RESUME_DIR
+
+    out = Path(out)
+    side = out / REQUEST_FILE
+    if resume and (out / RESUME_DIR).is_dir() and side.is_file() and not force:
+        try:
+            old = json.loads(side.read_text())
+        except (OSError, ValueError):
+            old = {}
+        diff = _differences(old, request)
+        if diff and restart:
+            shutil.rmtree(out / RESUME_DIR)
+        elif diff:
+            raise ValueError(
+                f"--resume: {out} holds a run started with other settings or data "
+                f"({'; '.join(diff)}); train into another --out, drop --resume to start over, "
+                "or pass --force-resume to continue anyway"
+            )
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(side, request)
+
+
+def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: was {a!r}, now {b!r}")
+    return out

@@ -90,7 +90,7 @@ def test_resolve_specs_all_and_names():
         (["--motions", "-2"], "--motions: must be a positive integer"),
         (["--workers", "0"], "--workers: must be a positive integer"),
         (["--shard-size", "0"], "--shard-size: must be a positive integer"),
-        (["--seed", "-1"], r"--seed: must be an integer >= 0, got -1"),
+        (["--seed", "-1"], r"--seed: must be an integer in \[0, 2\*\*63\), got -1"),
     ],
 )
 def test_generate_bad_input_exits_2(capsys, tmp_path, args, match):

@@ -28,7 +28,9 @@ import sys
 import time
 from pathlib import Path
 
-from ppl_ood.cli.common import positive
+from ppl_ood.cli.common import add_precision, positive
+from ppl_ood.cli.guard import check_checkpoint_out, check_prediction_out, refuse_overlap
+from ppl_ood.data.checks import check_seed
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -83,7 +85,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mcmc-warmup", type=int, default=None, help="mcmc: warm-up steps (100)")
     p.add_argument("--mcmc-chains", type=int, default=None, help="mcmc: chains per image (2)")
     p.add_argument("--out", type=Path, required=True, help="output FILE.json")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier --out FILE.json")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_precision(p)
     p.set_defaults(handler=_predict)
 
 
@@ -98,7 +102,15 @@ def _common_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--patience", type=int, default=5, help="early-stopping patience (5)")
     p.add_argument("--val-fraction", type=float, default=0.1, help="validation share (0.1)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in DIR")
+    p.add_argument(
+        "--force-resume", action="store_true",
+        help="with --resume: continue even a run started with other settings or data",
+    )  # fmt: skip
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace a finished checkpoint of this kind in DIR"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_precision(p)
 
 
 def parse_options(pairs: list[str], arg: str) -> dict:
@@ -116,9 +128,16 @@ def parse_options(pairs: list[str], arg: str) -> dict:
 
 
 def _check_files(paths: list[Path], arg: str = "--data") -> None:
+    from ppl_ood.data.storage import num_motions
+
     for path in paths:
         if not Path(path).is_file():
             raise FileNotFoundError(f"{arg}: no such file {str(path)!r}; pass a motions .h5 file")
+        if num_motions(path) == 0:
+            raise ValueError(
+                f"{arg}: {path} holds no motions; generate some with `ppl-ood generate "
+                "--motions N` (N >= 1)"
+            )
 
 
 def _load(paths: list[Path], limit: int | None = None):
@@ -139,16 +158,20 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
 
     for opt in ("epochs", "workers", "batch_size"):
         positive(getattr(args, opt), "--" + opt.replace("_", "-"))
+    check_seed(args.seed, "--seed")
     model = build_model(name, args.seed, options)  # an unknown name or option fails here
     _check_files(args.data)
+    refuse_overlap(args.out, "--out", [("--data", d) for d in args.data])
+    check_checkpoint_out(args.out, "vae" if name == "vae" else "predictor", args.overwrite,
+                         args.resume)  # fmt: skip
     torch.set_num_threads(1)
     cfg = TrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, patience=args.patience,
-        seed=args.seed, progress=not args.no_progress,
+        seed=args.seed, precision=args.precision, progress=not args.no_progress,
     )  # fmt: skip
     rec = train_from_files(
         model, args.data, args.out, cfg, val_fraction=args.val_fraction, resume=args.resume,
-        workers=args.workers,
+        workers=args.workers, force_resume=args.force_resume,
     )  # fmt: skip
     extra = {} if name == "vae" else {"family": model.family_name}
     print(json.dumps({"out": str(args.out), **extra, **_brief(rec)}))
@@ -213,10 +236,19 @@ def _predict(args: argparse.Namespace) -> int:
         )
     for opt in ("samples", "limit", "batch_size", "mcmc_chains"):
         positive(getattr(args, opt), "--" + opt.replace("_", "-"))
+    check_seed(args.seed, "--seed")
     _check_files([args.data])
     for arg, path in (("--predictor", args.predictor), ("--vae", args.vae)):
+        if path is not None and Path(path).is_file():
+            raise FileNotFoundError(
+                f"{arg}: {str(path)!r} is a file; pass the checkpoint *folder* (the one holding "
+                "meta.json and model.safetensors)"
+            )
         if path is not None and not Path(path).is_dir():
             raise FileNotFoundError(f"{arg}: no such checkpoint folder {str(path)!r}")
+    inputs = [("--data", args.data), ("--predictor", args.predictor), ("--vae", args.vae)]
+    refuse_overlap(args.out, "--out", inputs)
+    check_prediction_out(args.out, args.overwrite)
 
     import torch
 
@@ -239,6 +271,7 @@ def _predict(args: argparse.Namespace) -> int:
         vae, fam, motions.images, motions.actions, encoder=encoder.name, num_samples=args.samples,
         ttc=ttc.value, seed=args.seed, batch=args.batch_size, decode=decode.value,
         encoder_options=options, batch_options=per_batch, progress=not args.no_progress,
+        precision=args.precision,
     )  # fmt: skip
     rows = []
     for i in range(n):

@@ -26,8 +26,12 @@ def check_positive(value: object, arg: str) -> int:
     return int(value)
 
 
+MAX_SEED = 2**63
+"""Seeds must fit a signed 64-bit integer (torch and numpy keep them as int64)."""
+
+
 def check_seed(value: object, arg: str = "--seed") -> int:
-    """Return ``value`` as an int >= 0 (numpy's SeedSequence takes no negative entropy).
+    """Return ``value`` as an int in [0, 2**63) (no negative entropy; torch needs int64).
 
     Args:
         value: What the user gave.
@@ -39,9 +43,11 @@ def check_seed(value: object, arg: str = "--seed") -> int:
     Raises:
         ValueError: Naming ``arg``, if it is not an integer >= 0.
     """
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+    bad = isinstance(value, bool) or not isinstance(value, (int, np.integer))
+    if bad or not 0 <= value < MAX_SEED:
         raise ValueError(
-            f"{arg}: must be an integer >= 0, got {value!r}; pass e.g. {arg} 0 (the default)"
+            f"{arg}: must be an integer in [0, 2**63), got {value!r}; pass e.g. {arg} 0 "
+            "(the default)"
         )
     return int(value)
 

@@ -354,7 +354,8 @@ def read_motions(path: str | Path, rows: slice | np.ndarray | None = None) -> Mo
 
     Raises:
         FileNotFoundError, DataFileError: As :func:`open_motions`; also when the data itself
-            cannot be decompressed (a file truncated inside a dataset).
+            cannot be decompressed (a file truncated inside a dataset), or its values break the
+            contract (:func:`check_values`: the message names the first bad row).
     """
     with open_motions(path) as f:
         sel = slice(None) if rows is None else rows
@@ -364,4 +365,39 @@ def read_motions(path: str | Path, rows: slice | np.ndarray | None = None) -> Mo
             raise DataFileError(
                 f"{path}: cannot read the data (truncated or corrupt: {err}); {REGENERATE}"
             ) from None
+        row_ids = np.arange(int(f["actions"].shape[0]))[sel]
+        check_values(arrays["actions"], arrays["collided"], str(path), row_ids)
         return MotionArrays(**arrays, attrs=_decode_attrs(f.attrs))
+
+
+def check_values(
+    actions: np.ndarray, collided: np.ndarray, where: str, rows: np.ndarray | None = None
+) -> None:
+    """Refuse actions outside [-1, 1] (or not finite) and labels that are not cumulative 0/1.
+
+    Args:
+        actions: (N, 16) steering.
+        collided: (N, 16) labels: each 0 or 1, and once 1 always 1 (the car stays crashed).
+        where: The file, for the message.
+        rows: (N,) the rows' indices in the file (for the message); ``arange(N)`` if None.
+
+    Raises:
+        DataFileError: Naming the file, the first bad row and what is wrong with it.
+    """
+    rows = np.arange(len(actions)) if rows is None else np.asarray(rows)
+
+    def refuse(mask: np.ndarray, what: str) -> None:
+        bad = np.flatnonzero(mask)
+        if len(bad):
+            r = bad[0]
+            raise DataFileError(
+                f"{where}: row {int(rows[r])} (and {len(bad) - 1} more) {what}; {REGENERATE}"
+            )
+
+    a = np.asarray(actions, dtype=np.float64)
+    refuse(~np.isfinite(a).all(1) | (np.abs(a) > 1.0).any(1),
+           "has actions outside [-1, 1] or not finite")  # fmt: skip
+    y = np.asarray(collided)
+    refuse(~np.isin(y, (0, 1)).all(1), "has labels other than 0 and 1")
+    back = (np.diff(y.astype(np.int16), axis=1) < 0).any(1)
+    refuse(back, "has labels that go from 1 back to 0 (a crash is final: labels are cumulative)")

@@ -89,6 +89,16 @@ def _expected_checksums(files: list[str]) -> list[str]:
     return [sha256_file(f) for f in files]
 
 
+def _train_key(train_config: dict) -> dict:
+    """The training settings that make a checkpoint what it is.
+
+    A record written before the ``precision`` option existed was trained in fp32.
+    """
+    key = {k: v for k, v in train_config.items() if k not in _TRAIN_IGNORED}
+    key.setdefault("precision", "fp32")
+    return key
+
+
 def checkpoint_matches(spec: dict, model_config: dict, train_config: dict) -> bool:
     """Whether ``spec["out"]`` holds a finished checkpoint of exactly this training request."""
     from ppl_ood.checkpoint import CheckpointError, read_metadata
@@ -97,8 +107,7 @@ def checkpoint_matches(spec: dict, model_config: dict, train_config: dict) -> bo
         meta = read_metadata(spec["out"])
     except (CheckpointError, OSError, ValueError):
         return False
-    got = {k: v for k, v in (meta.get("train_config") or {}).items() if k not in _TRAIN_IGNORED}
-    want = {k: v for k, v in train_config.items() if k not in _TRAIN_IGNORED}
+    got, want = _train_key(meta.get("train_config") or {}), _train_key(train_config)
     prov = meta.get("provenance") or {}
     sums = [f.get("sha256") for f in prov.get("files") or []]
     vae = spec.get("vae")
@@ -124,8 +133,7 @@ def _drop_stale_resume(out: Path, train_config: dict) -> None:
         got = read_metadata(resume).get("train_config") or {}
     except (CheckpointError, OSError, ValueError):
         got = None
-    strip = lambda d: {k: v for k, v in d.items() if k not in _TRAIN_IGNORED}  # noqa: E731
-    if got is None or strip(got) != strip(train_config) or (out / "meta.json").is_file():
+    if got is None or _train_key(got) != _train_key(train_config) or (out / "meta.json").is_file():
         shutil.rmtree(resume)
 
 
@@ -133,9 +141,10 @@ def train_task(spec: dict) -> dict:
     """Train the VAE (``spec["kind"] == "vae"``) or a predictor family; skip if already done.
 
     Spec keys: ``kind``, ``out``, ``train_files``, ``seed``, ``epochs``, ``batch_size``, ``lr``,
-    ``patience``, ``val_fraction``, ``plugins``, ``progress``; the VAE also ``vae_config`` (its
-    constructor options); families also ``family``, ``options`` (constructor options) and
-    ``vae`` (a VAE checkpoint folder: train on its reconstructions of the images, else None).
+    ``patience``, ``val_fraction``, ``plugins``, ``progress`` (and ``precision`` for bf16); the
+    VAE also ``vae_config`` (its constructor options); families also ``family``, ``options``
+    (constructor options) and ``vae`` (a VAE checkpoint folder: train on its reconstructions
+    of the images, else None).
     The work is :func:`ppl_ood.workflow.train_from_files`, the entry of ``ppl-ood train``, so a
     checkpoint the CLI made with the same settings is accepted as this stage's output.
     """
@@ -153,6 +162,7 @@ def train_task(spec: dict) -> dict:
         lr=spec["lr"],
         patience=spec["patience"],
         seed=spec["seed"],
+        precision=spec.get("precision", "fp32"),
         progress=spec.get("progress", False),
     )
     if spec["kind"] == "vae":
@@ -173,6 +183,7 @@ def train_task(spec: dict) -> dict:
         val_fraction=spec["val_fraction"],
         recon_vae=spec.get("vae"),
         resume=True,
+        restart_on_mismatch=True,
     )
     return {
         "out": spec["out"],
@@ -223,7 +234,7 @@ def predict_task(spec: dict) -> dict:
 
     Spec keys: ``out``, ``files``, ``indices``, ``predictor``, ``vae`` (or None), ``encoder`` (a
     registered encoder posterior), ``encoder_options``, ``samples``, ``ttc``, ``decode``,
-    ``seed``, ``batch``, ``plugins``. The loop is
+    ``seed``, ``batch``, ``plugins`` and, for bf16, ``precision``. The loop is
     :func:`~ppl_ood.inference.batched.predict_motions`, as ``ppl-ood predict``.
     """
     if _done(spec):
@@ -250,6 +261,7 @@ def predict_task(spec: dict) -> dict:
         batch=spec["batch"],
         decode=spec.get("decode", "sample"),
         encoder_options=options,
+        precision=spec.get("precision", "fp32"),
     )
     return _finish(spec, pred.arrays() | stored, t0)
 

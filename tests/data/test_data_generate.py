@@ -249,7 +249,7 @@ def test_a_run_removes_only_its_own_temporaries(spec, tmp_path):
         ({"motions": -3}, r"--motions: must be a positive integer"),
         ({"workers": 0}, r"--workers: must be a positive integer"),
         ({"shard_size": 0}, r"--shard-size: must be a positive integer"),
-        ({"seed": -1}, r"--seed: must be an integer >= 0, got -1"),
+        ({"seed": -1}, r"--seed: must be an integer in \[0, 2\*\*63\), got -1"),
         ({"motions": 2.5}, r"--motions: must be a positive integer, got 2\.5"),
     ],
 )

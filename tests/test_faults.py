@@ -1,0 +1,240 @@
+"""Nothing lost, nothing mixed: the bad outcomes found by probing the CLI, kept from coming back.
+
+Every test here failed on the code before the guards: outputs that replaced inputs or another
+kind's checkpoint, resumes that mixed two runs, a file given twice, labels that are not
+cumulative.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from ppl_ood.cli import main
+from ppl_ood.data.storage import DataFileError, read_motions
+
+
+def sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def tree_sha(folder):
+    return {p.name: sha(p) for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def run(argv, capsys):
+    code = main([str(a) for a in argv])
+    return code, capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    """A tiny dataset, a 1-epoch predictor and a 1-epoch VAE (through the CLI)."""
+    from ppl_ood.data.generate import generate_env
+    from ppl_ood.sim.scenarios import get_env
+
+    root = tmp_path_factory.mktemp("faults")
+    data = root / "train_a.h5"
+    generate_env(get_env("textures", "train_a"), 40, 0, data, progress=False)
+    det = root / "det1"
+    vae = root / "vae"
+    common = ["--data", data, "--epochs", "1", "--batch-size", "16", "--no-progress"]
+    assert main([str(a) for a in ["train", "predictor", "--family", "deterministic", *common,
+                                  "--out", det]]) == 0  # fmt: skip
+    assert main([str(a) for a in ["train", "vae", *common, "--latent-dim", "4", "--out", vae]]) == 0
+    return {"root": root, "data": data, "det": det, "vae": vae}
+
+
+def _predict(made, out, *extra):
+    return ["predict", "--predictor", made["det"], "--encoder", "none", "--data", made["data"],
+            "--limit", "4", "--samples", "2", "--no-progress", "--out", out, *extra]  # fmt: skip
+
+
+def test_predict_never_replaces_its_data_or_its_checkpoint(made, capsys):
+    before = sha(made["data"]), tree_sha(made["det"])
+    code, err = run(_predict(made, made["data"]), capsys)
+    assert code == 2 and "--out" in err and "is the input --data" in err
+    code, err = run(_predict(made, made["det"] / "meta.json"), capsys)
+    assert code == 2 and "lies inside the input --predictor" in err
+    assert (sha(made["data"]), tree_sha(made["det"])) == before
+
+
+def test_predict_replaces_its_own_output_only_with_overwrite(made, capsys, tmp_path):
+    out = tmp_path / "p.json"
+    assert run(_predict(made, out), capsys)[0] == 0
+    first = sha(out)
+    code, err = run(_predict(made, out), capsys)
+    assert code == 2 and "--overwrite" in err and sha(out) == first
+    assert run(_predict(made, out, "--overwrite"), capsys)[0] == 0
+    other = tmp_path / "notes.json"
+    other.write_text('{"mine": 1}')
+    code, err = run(_predict(made, other, "--overwrite"), capsys)
+    assert code == 2 and "not a prediction file" in err and other.read_text() == '{"mine": 1}'
+
+
+def test_a_checkpoint_file_given_as_a_folder_says_so(made, capsys, tmp_path):
+    argv = _predict(made, tmp_path / "p.json")
+    argv[argv.index(made["det"])] = made["det"] / "model.safetensors"
+    code, err = run(argv, capsys)
+    assert code == 2 and "is a file; pass the checkpoint *folder*" in err
+
+
+def test_training_never_replaces_another_kind(made, capsys):
+    before = tree_sha(made["det"])
+    code, err = run(["train", "vae", "--data", made["data"], "--epochs", "1", "--out",
+                     made["det"]], capsys)  # fmt: skip
+    assert code == 2 and "holds a predictor checkpoint, not a vae checkpoint" in err
+    code, err = run(["train", "predictor", "--family", "bbb", "--data", made["data"], "--out",
+                     made["root"]], capsys)  # fmt: skip
+    assert code == 2 and "contains the input --data" in err
+    assert tree_sha(made["det"]) == before
+
+
+def test_training_replaces_its_own_kind_only_with_overwrite(made, capsys, tmp_path):
+    ck = tmp_path / "det"
+    shutil.copytree(made["det"], ck)
+    argv = ["train", "predictor", "--family", "deterministic", "--data", made["data"],
+            "--epochs", "1", "--batch-size", "16", "--no-progress", "--out", ck]  # fmt: skip
+    code, err = run(argv, capsys)
+    assert code == 2 and "--overwrite to replace it" in err
+    assert run([*argv, "--overwrite"], capsys)[0] == 0
+
+
+def test_resume_refuses_a_run_of_other_settings(made, capsys, tmp_path):
+    ck = tmp_path / "det"
+    argv = ["train", "predictor", "--family", "deterministic", "--data", made["data"],
+            "--batch-size", "16", "--no-progress", "--out", ck]  # fmt: skip
+    assert run([*argv, "--epochs", "1"], capsys)[0] == 0
+    (ck / "meta.json").unlink()  # as if interrupted after its first epoch
+    code, err = run([*argv, "--epochs", "2", "--resume", "--lr", "0.01"], capsys)
+    assert code == 2 and "train_config.lr: was 0.001, now 0.01" in err
+    assert run([*argv, "--epochs", "2", "--resume", "--lr", "0.01", "--force-resume"],
+               capsys)[0] == 0  # fmt: skip
+
+
+def test_the_same_file_twice_is_refused(made, capsys, tmp_path):
+    copy = tmp_path / "copy.h5"
+    shutil.copy(made["data"], copy)
+    for second in (made["data"].parent / "." / made["data"].name, copy):
+        code, err = run(["train", "predictor", "--family", "deterministic", "--data", made["data"],
+                         second, "--epochs", "1", "--out", tmp_path / "x"], capsys)  # fmt: skip
+        assert code == 2 and "are the same file" in err
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda y, a: y.__setitem__((3, slice(None)), [0, 0, 0, 1] + [0] * 12),
+         "row 3 .* back to 0"),
+        (lambda y, a: y.__setitem__((5, 0), 7), "row 5 .* other than 0 and 1"),
+        (lambda y, a: a.__setitem__((2, 4), np.nan), "row 2 .* actions"),
+        (lambda y, a: a.__setitem__((1, 0), 1.5), "row 1 .* outside \\[-1, 1\\]"),
+    ],
+)
+def test_bad_values_are_refused_naming_the_file_and_row(made, tmp_path, edit, message):
+    bad = tmp_path / "bad.h5"
+    shutil.copy(made["data"], bad)
+    with h5py.File(bad, "r+") as f:
+        y, a = f["collided"][:], f["actions"][:]
+        edit(y, a)
+        f["collided"][:] = y
+        f["actions"][:] = a
+    with pytest.raises(DataFileError, match=f"bad.h5: {message}"):
+        read_motions(bad)
+
+
+def test_workers_die_with_a_killed_parent(tmp_path):
+    """A killed run leaves no worker behind to write into its folder (Linux)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PR_SET_PDEATHSIG is Linux-only")
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import os, time\n"
+        "from ppl_ood.parallel import run_tasks\n"
+        "def task(i):\n"
+        "    open(f'{i}.pid', 'w').write(str(os.getpid()))\n"
+        "    time.sleep(60)\n"
+        "if __name__ == '__main__':\n"
+        "    run_tasks(task, [(0,), (1,)], workers=2, progress=False)\n"
+    )
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path)
+    pid_files = [tmp_path / "0.pid", tmp_path / "1.pid"]
+    deadline = time.time() + 60
+    while not all(p.is_file() and p.read_text() for p in pid_files) and time.time() < deadline:
+        time.sleep(0.2)
+    workers = [int(p.read_text()) for p in pid_files]
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.time() + 10
+    alive = workers
+    while alive and time.time() < deadline:
+        time.sleep(0.2)
+        alive = [w for w in workers if os.path.exists(f"/proc/{w}") and
+                 "Z" not in open(f"/proc/{w}/stat").read().split()[2]]  # fmt: skip
+    assert not alive, f"workers {alive} outlived their killed parent"
+
+
+def _edited_copy(made, tmp_path, edit):
+    import json
+
+    ck = tmp_path / "ck"
+    shutil.copytree(made["det"], ck)
+    meta = json.loads((ck / "meta.json").read_text())
+    edit(meta)
+    (ck / "meta.json").write_text(json.dumps(meta))
+    return ck
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda m: m["family_meta"]["config"]["net"].__setitem__("hidden_dim", 10**7),
+         r"hidden_dim: must be an integer in \[1, 8192\]"),
+        (lambda m: m["family_meta"]["config"]["net"].__setitem__("hidden_dim", -3),
+         "hidden_dim: must be an integer"),
+        (lambda m: m.pop("family_meta"), "has no 'family_meta' table"),
+        (lambda m: m.__setitem__("tensor_file", "../../elsewhere.safetensors"),
+         "not a file name inside the checkpoint folder"),
+    ],
+)
+def test_a_hand_edited_checkpoint_is_refused_before_any_allocation(made, tmp_path, edit, message):
+    from ppl_ood.checkpoint import CheckpointError
+    from ppl_ood.models.io import load_family
+
+    ck = _edited_copy(made, tmp_path, edit)
+    with pytest.raises(CheckpointError, match=message):
+        load_family(ck)
+
+
+@pytest.mark.parametrize("seed", ["-1", str(2**64)])
+def test_bad_seeds_name_the_option(made, capsys, tmp_path, seed):
+    code, err = run(["train", "predictor", "--family", "deterministic", "--data", made["data"],
+                     "--seed", seed, "--out", tmp_path / "x"], capsys)  # fmt: skip
+    assert code == 2 and "--seed: must be an integer in [0, 2**63)" in err
+    code, err = run(["generate", "--scenario", "textures", "--env", "train_a", "--motions", "2",
+                     "--seed", seed, "--out", tmp_path / "d"], capsys)  # fmt: skip
+    assert code == 2 and "--seed" in err
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_a_file_without_motions_is_refused_plainly(made, capsys, tmp_path):
+    from ppl_ood.data.storage import read_motions, write_motions
+
+    src = read_motions(made["data"])
+    empty = tmp_path / "empty.h5"
+    from ppl_ood.data.storage import DATASETS
+
+    arrays = {k: getattr(src, k)[:0] for k in DATASETS}
+    write_motions(empty, arrays, {})
+    code, err = run(["train", "vae", "--data", empty, "--out", tmp_path / "v"], capsys)
+    assert code == 2 and "empty.h5 holds no motions" in err
