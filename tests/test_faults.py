@@ -238,3 +238,24 @@ def test_a_file_without_motions_is_refused_plainly(made, capsys, tmp_path):
     write_motions(empty, arrays, {})
     code, err = run(["train", "vae", "--data", empty, "--out", tmp_path / "v"], capsys)
     assert code == 2 and "empty.h5 holds no motions" in err
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        ("spawn = [[20, 20, 22, 22]]", "reaches outside the walls"),
+        ('objects = [{ kind = "cone", pose = [30, 4] }]', "lies outside the walls"),
+    ],
+)
+def test_a_scenario_with_spawn_or_objects_outside_the_walls_is_refused(tmp_path, extra, message):
+    from ppl_ood.sim.scenarios import ScenarioError, get_env
+
+    (tmp_path / "mine.toml").write_text(
+        '[scenario]\nname = "mine"\ndescription = "x"\n[base]\n'
+        "walls = [{ points = [[0, 0], [8, 0], [8, 6], [0, 6]], closed = true }]\n"
+        f"{extra}\n[base.textures]\n"
+        'wall = { kind = "plain", colors = [[200, 200, 200]] }\n'
+        'floor = { kind = "plain", colors = [[90, 90, 90]] }\n[env.train]\n'
+    )
+    with pytest.raises(ScenarioError, match=message):
+        get_env("mine", "train", [tmp_path])

@@ -362,6 +362,17 @@ def validate_env(cfg: Any, where: str, key: str) -> dict:
         _validate_object(o, where, f"{key}.objects[{i}]", out["textures"])
         for i, o in enumerate(objs)
     ]
+    xs = [p[0] for w in out["walls"] for p in w["points"]]
+    ys = [p[1] for w in out["walls"] for p in w["points"]]
+    box = [min(xs), min(ys), max(xs), max(ys)]  # what the walls enclose at most
+    for i, o in enumerate(out["objects"]):
+        x, y = o["pose"][:2]
+        if not (box[0] <= x <= box[2] and box[1] <= y <= box[3]):
+            raise _err(
+                where, f"{key}.objects[{i}].pose",
+                f"({x}, {y}) lies outside the walls (x in [{box[0]}, {box[2]}], y in "
+                f"[{box[1]}, {box[3]}]); the camera would never see it",
+            )  # fmt: skip
     spawn = cfg.get("spawn")
     if spawn is not None:
         if not isinstance(spawn, list) or not spawn:
@@ -371,11 +382,15 @@ def validate_env(cfg: Any, where: str, key: str) -> dict:
             r = _vec(r, 4, where, f"{key}.spawn[{i}]")
             if r[2] <= r[0] or r[3] <= r[1]:
                 raise _err(where, f"{key}.spawn[{i}]", f"need x0 < x1 and y0 < y1, got {r}")
+            if r[0] < box[0] or r[1] < box[1] or r[2] > box[2] or r[3] > box[3]:
+                raise _err(
+                    where, f"{key}.spawn[{i}]",
+                    f"{r} reaches outside the walls ({box}); the car would start outside "
+                    "the room",
+                )  # fmt: skip
             out["spawn"].append(r)
     else:
-        xs = [p[0] for w in out["walls"] for p in w["points"]]
-        ys = [p[1] for w in out["walls"] for p in w["points"]]
-        out["spawn"] = [[min(xs), min(ys), max(xs), max(ys)]]
+        out["spawn"] = [box]
     return out
 
 
