@@ -371,7 +371,9 @@ def figures(specs: list[dict], shown: list[tuple], out: Path) -> None:
         rec = json.loads(Path(s["metrics"]).read_text())
         dims = 3 * 36 * 64
         density = s["options"].get("likelihood") not in DISCRETE
-        shift = math.log2(255.0) if density else 0.0  # a density's D log 255, per dimension
+        # a density's D log 255 per dimension puts it on the 8-bit scale (no dequantization
+        # here: the NLL column of the table is the dequantized bound)
+        shift = math.log2(255.0) if density else 0.0
         curves[s["setting"]] = [v / (dims * math.log(2.0)) + shift for v in rec["val_losses"]]
-    fig = loss_curves_figure(curves, ylabel="validation -ELBO, bits/dim (+log2 255 for a density)")
+    fig = loss_curves_figure(curves, ylabel="validation -ELBO (bits/dim)")
     save_figure(fig, out / "convergence.png")
