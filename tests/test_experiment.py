@@ -181,11 +181,14 @@ def test_deterministic_plus_nll_thresholds_come_from_the_training_environment(ti
         ttc_mean=tr["deterministic"]["ttc_mean"],
         nll=tr["nll"]["nll"],
     ).betas
+    # and the two trivial rules (never / always intervene), so every test curve spans 0-1
+    betas = np.vstack([betas, [[-np.inf, np.inf], [np.inf, np.inf]]])
     te = {k: read_result(run.prediction(0, "test_cones", k)) for k in ("deterministic", "nll")}
     want = evaluate_at(
         "deterministic+nll",
         betas,
         te["deterministic"]["collided"],
+        ties="mean",
         ttc_mean=te["deterministic"]["ttc_mean"],
         nll=te["nll"]["nll"],
     )
