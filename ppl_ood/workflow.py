@@ -182,6 +182,21 @@ def train_from_files(
     )
 
 
+#: Training settings that do not change what a run computes.
+TRAIN_IGNORED = ("progress",)
+
+
+def train_key(train_config: dict) -> dict:
+    """The training settings that make a checkpoint what it is.
+
+    ``progress`` is left out; a record written before the ``precision`` option existed was
+    trained in fp32.
+    """
+    key = {k: v for k, v in train_config.items() if k not in TRAIN_IGNORED}
+    key.setdefault("precision", "fp32")
+    return key
+
+
 #: The file in a checkpoint folder that says what its (possibly unfinished) training run was.
 REQUEST_FILE = "train_request.json"
 
@@ -189,10 +204,9 @@ REQUEST_FILE = "train_request.json"
 def _resume_request(model: Any, cfg: Any, prov: dict, val_fraction: float, recon_vae) -> dict:
     from ppl_ood.checkpoint import checkpoint_sha256
 
-    train_config = {k: v for k, v in cfg.to_dict().items() if k != "progress"}
     return {
         "model": model.config() if hasattr(model, "config") else type(model).__name__,
-        "train_config": train_config,
+        "train_config": train_key(cfg.to_dict()),
         "data_sha256": [f["sha256"] for f in prov["files"]],
         "val_fraction": val_fraction,
         "recon_of_sha256": checkpoint_sha256(recon_vae) if recon_vae else None,

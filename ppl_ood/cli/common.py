@@ -9,13 +9,15 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
+from ppl_ood.inference.precision import Precision
+
 PLUGIN_HELP = (
     "import MODULE first, so that the families, encoders, likelihoods and rules it registers "
     "can be named (repeatable; a module file in the current folder or on PYTHONPATH)"
 )
 
 
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = tuple(p.value for p in Precision)
 """The values of ``--precision`` (:class:`ppl_ood.inference.precision.Precision`)."""
 
 

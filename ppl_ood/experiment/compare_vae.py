@@ -94,21 +94,22 @@ def setting_task(spec: dict) -> dict:
     import torch
 
     from ppl_ood.atomic import write_json_atomic
+    from ppl_ood.checkpoint import read_metadata
     from ppl_ood.experiment.tasks import checkpoint_matches
     from ppl_ood.inference.svi import TrainConfig
     from ppl_ood.models.io import load_family, load_vae
     from ppl_ood.workflow import build_model, load_rows, train_from_files
 
     out = Path(spec["metrics"])
-    if out.is_file() and json.loads(out.read_text()).get("request") == spec:
-        return json.loads(out.read_text())
+    if out.is_file():
+        done = json.loads(out.read_text())
+        if done.get("request") == spec:
+            return done
     torch.set_num_threads(1)
     cfg = TrainConfig(**spec["train"])
     ck = {"out": spec["checkpoint"], "train_files": spec["train_files"], "vae": None}
     model = build_model("vae", cfg.seed, spec["options"])
-    if checkpoint_matches(ck, model.config(), cfg.to_dict()):
-        vae = load_vae(spec["checkpoint"])
-    else:
+    if not checkpoint_matches(ck, model.config(), cfg.to_dict()):
         try:
             train_from_files(model, spec["train_files"], spec["checkpoint"], cfg, resume=True,
                              restart_on_mismatch=True)  # fmt: skip
@@ -116,9 +117,8 @@ def setting_task(spec: dict) -> dict:
             res = {"request": spec, "failed": str(e)}
             write_json_atomic(out, res)
             return res
-        vae = load_vae(spec["checkpoint"])
-    meta = json.loads((Path(spec["checkpoint"]) / "meta.json").read_text())
-    rec = meta["record"]
+    vae = load_vae(spec["checkpoint"])
+    rec = read_metadata(spec["checkpoint"])["record"]
     _, val = load_rows(spec["train_files"]).split(spec["val_fraction"], seed=cfg.seed)
     judge = load_family(spec["judge"])
     seed = spec["seed"]
@@ -141,26 +141,41 @@ def setting_task(spec: dict) -> dict:
     return res
 
 
+def _crash_causes(files: list[str], kind: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per motion of ``files``: crashed within 2 s, and (with ``kind``) hit ``kind`` first.
+
+    Reads only the ``collided`` and ``hit_kind`` datasets, not the images.
+    """
+    from ppl_ood.data.storage import HIT_KINDS, open_motions
+    from ppl_ood.task import CRASH_STEP_2S
+
+    crashed, hit = [], []
+    for f in files:
+        with open_motions(f) as h:
+            crashed.append(np.asarray(h["collided"][:, CRASH_STEP_2S]).astype(bool))
+            if kind is None:
+                continue
+            if "hit_kind" not in h:
+                raise ValueError(f"focus_kind: {f} has no crash attribution (schema version 1)")
+            if kind not in HIT_KINDS:
+                raise ValueError(
+                    f"focus_kind: unknown kind {kind!r}; valid: {', '.join(HIT_KINDS)}"
+                )
+            hit.append(np.asarray(h["hit_kind"]) == HIT_KINDS.index(kind))
+    c = np.concatenate(crashed)
+    return c, (np.concatenate(hit) & c) if kind is not None else np.zeros_like(c)
+
+
 def _focus_indices(files: list[str], kind: str | None, limit: int, seed: int) -> list[int]:
     """A seeded subset of ``limit`` motions of ``files``, in increasing order.
 
     With ``kind``, only the motions that hit ``kind`` first within 2 s and those that do not
     crash within 2 s are drawn from (an AUROC of the crashes that ``kind`` causes).
     """
-    from ppl_ood.data.storage import HIT_KINDS, read_motions
-    from ppl_ood.task import CRASH_STEP_2S
-
-    parts = [read_motions(f) for f in files]
-    n = sum(len(p.actions) for p in parts)
-    keep = np.arange(n)
+    crashed, hit = _crash_causes(files, kind)
+    keep = np.arange(len(crashed))
     if kind is not None:
-        if not all(p.has_attribution for p in parts):
-            raise ValueError(f"focus_kind: {files} have no crash attribution (schema version 1)")
-        if kind not in HIT_KINDS:
-            raise ValueError(f"focus_kind: unknown kind {kind!r}; valid: {', '.join(HIT_KINDS)}")
-        hit = np.concatenate([p.hit_kind for p in parts]) == HIT_KINDS.index(kind)
-        crashed = np.concatenate([p.collided[:, CRASH_STEP_2S] for p in parts]).astype(bool)
-        keep = keep[(hit & crashed) | ~crashed]
+        keep = keep[hit | ~crashed]
     rng = np.random.default_rng(seed)
     take = rng.choice(len(keep), size=min(limit, len(keep)), replace=False)
     return sorted(int(i) for i in keep[take])
@@ -253,9 +268,9 @@ def compare_vaes(
     shown = [("test", t["files"], t["indices"][:3]) for k, t in tests.items() if k == "test"]
     if test_files and focus_kind:
         t = tests[f"test ({focus_kind} crashes)"]
-        hits = _crashes_into(t["files"], t["indices"], focus_kind)
-        shown.append((f"{focus_kind} crash", t["files"], hits[:3]))
-    figures(specs, shown, out)
+        hit = _crash_causes(t["files"], focus_kind)[1]
+        shown.append((f"{focus_kind} crash", t["files"], [i for i in t["indices"] if hit[i]][:3]))
+    figures(specs, by_name, shown, out)
     return report
 
 
@@ -317,18 +332,7 @@ def comparison_table(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _crashes_into(files: list[str], indices: list[int], kind: str) -> list[int]:
-    """Those of ``indices`` whose motion hits ``kind`` first within 2 s."""
-    from ppl_ood.data.storage import HIT_KINDS
-    from ppl_ood.task import CRASH_STEP_2S
-    from ppl_ood.workflow import read_rows
-
-    r = read_rows(files, indices)
-    hit = (r["hit_kind"] == HIT_KINDS.index(kind)) & (r["collided"][:, CRASH_STEP_2S] > 0)
-    return [i for i, h in zip(indices, hit, strict=True) if h]
-
-
-def figures(specs: list[dict], shown: list[tuple], out: Path) -> None:
+def figures(specs: list[dict], results: dict[str, dict], shown: list[tuple], out: Path) -> None:
     """Write ``reconstructions.png`` and ``convergence.png``.
 
     The first shows validation and test images with each setting's mean and one sampled
@@ -351,7 +355,7 @@ def figures(specs: list[dict], shown: list[tuple], out: Path) -> None:
     labels = [f"{name} {i + 1}" for name, g in groups for i in range(len(g))]
     rows = {}
     gen = torch.Generator().manual_seed(s0["seed"])
-    specs = [s for s in specs if "failed" not in json.loads(Path(s["metrics"]).read_text())]
+    specs = [s for s in specs if "failed" not in results[s["setting"]]]
     for s in specs:
         vae = load_vae(s["checkpoint"])
         with torch.no_grad():
@@ -368,7 +372,7 @@ def figures(specs: list[dict], shown: list[tuple], out: Path) -> None:
     save_figure(fig, out / "reconstructions.png")
     curves = {}
     for s in specs:
-        rec = json.loads(Path(s["metrics"]).read_text())
+        rec = results[s["setting"]]
         dims = 3 * 36 * 64
         density = s["options"].get("likelihood") not in DISCRETE
         # a density's D log 255 per dimension puts it on the 8-bit scale (no dequantization

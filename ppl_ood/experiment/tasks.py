@@ -22,9 +22,7 @@ import numpy as np
 
 from ppl_ood.atomic import atomic_path
 from ppl_ood.checkpoint import checkpoint_sha256
-
-#: The keys of a training spec that define the checkpoint (compared before skipping).
-_TRAIN_IGNORED = ("progress",)
+from ppl_ood.workflow import train_key
 
 
 def write_result(
@@ -89,16 +87,6 @@ def _expected_checksums(files: list[str]) -> list[str]:
     return [sha256_file(f) for f in files]
 
 
-def _train_key(train_config: dict) -> dict:
-    """The training settings that make a checkpoint what it is.
-
-    A record written before the ``precision`` option existed was trained in fp32.
-    """
-    key = {k: v for k, v in train_config.items() if k not in _TRAIN_IGNORED}
-    key.setdefault("precision", "fp32")
-    return key
-
-
 def checkpoint_matches(spec: dict, model_config: dict, train_config: dict) -> bool:
     """Whether ``spec["out"]`` holds a finished checkpoint of exactly this training request."""
     from ppl_ood.checkpoint import CheckpointError, read_metadata
@@ -107,7 +95,7 @@ def checkpoint_matches(spec: dict, model_config: dict, train_config: dict) -> bo
         meta = read_metadata(spec["out"])
     except (CheckpointError, OSError, ValueError):
         return False
-    got, want = _train_key(meta.get("train_config") or {}), _train_key(train_config)
+    got, want = train_key(meta.get("train_config") or {}), train_key(train_config)
     prov = meta.get("provenance") or {}
     sums = [f.get("sha256") for f in prov.get("files") or []]
     vae = spec.get("vae")
@@ -133,7 +121,7 @@ def _drop_stale_resume(out: Path, train_config: dict) -> None:
         got = read_metadata(resume).get("train_config") or {}
     except (CheckpointError, OSError, ValueError):
         got = None
-    if got is None or _train_key(got) != _train_key(train_config) or (out / "meta.json").is_file():
+    if got is None or train_key(got) != train_key(train_config) or (out / "meta.json").is_file():
         shutil.rmtree(resume)
 
 
