@@ -151,6 +151,15 @@ def test_run_folder_has_config_metrics_tables_and_every_figure(tiny_run):
         "Deterministic + NLL",
     ):
         assert f"| {method} |" in table, method
+    # how each model's training ended, read from its checkpoint: 1 epoch of a cap of 1
+    training = report["training"]
+    assert set(training) == {
+        f"seed_0/{m}" for m in ("vae", *cfg.families, "deterministic-recon")
+    }
+    for rec in training.values():
+        assert rec["epochs_run"] == rec["epochs"] == 1 and rec["best_epoch"] == 1
+        assert rec["stopped_early"] is False and rec["seconds"] > 0
+    assert "seed_0/vae 1/1 (best 1)" in table
     csv_rows = (out / "metrics.csv").read_text().splitlines()
     assert csv_rows[0].startswith("set,method,seed,averted@50%")
     assert len(csv_rows) == 1 + 4 * 11  # 4 sets x 11 methods x 1 seed

@@ -120,22 +120,52 @@ def _subset_line(label: str, seed: str, m: dict) -> str:
     return text + f"{m['seconds_per_image']:.1f} s per image.\n"
 
 
-def training_seconds(run: Run) -> dict[str, float]:
-    """Seconds each model's training took, from its checkpoint record (``seed_<s>/<model>``)."""
+def training_records(run: Run) -> dict[str, dict]:
+    """How each model's training went, from its checkpoint (``seed_<s>/<model>``).
+
+    Per model: ``seconds`` (wall time of training), ``epochs_run``, ``epochs`` (the cap),
+    ``best_epoch`` (1-based: the epoch whose weights were kept) and ``stopped_early`` (early
+    stopping, not the cap, ended training; a bootstrap ensemble only when every member stopped).
+    A model whose checkpoint is missing or unreadable is left out.
+    """
     from ppl_ood.checkpoint import CheckpointError, read_metadata
 
     out = {}
     for s in run.all_seeds():
         recon = [Row(f, "amortized", recon=True).model for f in run.cfg.recon_families]
-        models = ["vae", *run.cfg.families, *recon]
-        for m in models:
+        for m in ["vae", *run.cfg.families, *recon]:
             try:
-                rec = read_metadata(run.checkpoint(s, m)).get("record") or {}
+                meta = read_metadata(run.checkpoint(s, m))
             except (CheckpointError, OSError, ValueError):
                 continue
-            if rec.get("seconds") is not None:
-                out[f"seed_{s}/{m}"] = float(rec["seconds"])
+            rec = meta.get("record") or {}
+            if rec.get("seconds") is None:
+                continue
+            out[f"seed_{s}/{m}"] = {
+                "seconds": float(rec["seconds"]),
+                "epochs_run": int(rec.get("epochs_run", 0)),
+                "epochs": (meta.get("train_config") or {}).get("epochs"),
+                "best_epoch": int(rec.get("best_epoch", -1)) + 1,
+                "stopped_early": bool(rec.get("stopped_early", False)),
+            }
     return out
+
+
+def _training_lines(training: dict[str, dict]) -> str:
+    seconds = ", ".join(f"{k} {v['seconds']:.0f}" for k, v in training.items())
+    epochs = ", ".join(
+        f"{k} {v['epochs_run']}/{v['epochs']} (best {v['best_epoch']}"
+        + (", stopped early)" if v["stopped_early"] else ")")
+        for k, v in training.items()
+    )
+    return (
+        "Training time recorded in each checkpoint (s; also when trained by `ppl-ood train`): "
+        + seconds
+        + "\n\nEpochs run of the cap per checkpoint (best: the epoch whose weights were kept; "
+        + "stopped early: patience ran out before the cap): "
+        + epochs
+        + "\n"
+    )
 
 
 def write_report(run: Run) -> dict:
@@ -145,7 +175,7 @@ def write_report(run: Run) -> dict:
 
     t0 = time.perf_counter()
     sets = evaluate_run(run)
-    training = training_seconds(run)
+    training = training_records(run)
     figures = write_figures(run, sets)
     run.record_time("report", time.perf_counter() - t0)
     wall = run.timings()
@@ -153,7 +183,8 @@ def write_report(run: Run) -> dict:
         "experiment": run.cfg.to_dict(),
         "seeds": run.all_seeds(),
         "wall_seconds": wall | {"total": sum(wall.values())},
-        "training_seconds": training,
+        "training_seconds": {k: v["seconds"] for k, v in training.items()},
+        "training": training,
         "sets": sets,
         "figures": figures,
     }
@@ -161,9 +192,6 @@ def write_report(run: Run) -> dict:
     write_text_atomic(run.root / "metrics.csv", _csv(sets, run.all_seeds(), run.row_map()))
     write_text_atomic(
         run.root / "table.md",
-        _markdown(run, sets, report["wall_seconds"])
-        + "Training time recorded in each checkpoint (s; also when trained by `ppl-ood train`): "
-        + ", ".join(f"{k} {v:.0f}" for k, v in training.items())
-        + "\n",
+        _markdown(run, sets, report["wall_seconds"]) + _training_lines(training),
     )
     return json.loads(json.dumps(report))
