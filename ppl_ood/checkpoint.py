@@ -18,6 +18,7 @@ differ from the manifest, and anything that is not valid JSON/safetensors.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from importlib import metadata as _md
 from pathlib import Path
@@ -95,9 +96,28 @@ def save_checkpoint(out_dir: str | Path, tensors: dict, metadata: dict) -> Path:
             "tensor_sha256": digest,
             "versions": package_versions(),
         }
-        text = json.dumps(meta, indent=2, sort_keys=True, default=_json_default)
-    write_text_atomic(out / META_FILE, text)
+    write_metadata(out, meta)
     return out
+
+
+def metadata_sha256(meta: dict) -> str:
+    """SHA-256 of ``meta`` (without its ``meta_sha256``) as canonical JSON."""
+    body = {k: v for k, v in meta.items() if k != "meta_sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), default=_json_default)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def write_metadata(path: str | Path, meta: dict) -> Path:
+    """Write a checkpoint's ``meta.json`` atomically, sealed with its ``meta_sha256``.
+
+    The seal detects a corrupted or truncated ``meta.json`` (any changed byte of its content);
+    it is not a signature: whoever edits the file on purpose can seal it again, and the loaders'
+    own checks (manifest, tensor checksum, bounds of every config) still apply.
+    """
+    meta = json.loads(json.dumps(meta, default=_json_default))  # what the file will hold
+    meta["meta_sha256"] = metadata_sha256(meta)
+    text = json.dumps(meta, indent=2, sort_keys=True)
+    return write_text_atomic(_dir_of(path) / META_FILE, text)
 
 
 def _json_default(obj: Any) -> Any:
@@ -142,6 +162,12 @@ def read_metadata(path: str | Path) -> dict:
         raise CheckpointError(
             f"checkpoint: {meta_path} has format_version {version!r}; this ppl-ood reads "
             f"format_version {FORMAT_VERSION} only (re-train or convert the checkpoint)"
+        )
+    seal = meta.get("meta_sha256")  # absent in checkpoints written before the seal existed
+    if seal is not None and seal != metadata_sha256(meta):
+        raise CheckpointError(
+            f"checkpoint: {meta_path} does not match its meta_sha256 (corrupted, or edited by "
+            "hand); refusing it: re-train, or restore the file"
         )
     return meta
 

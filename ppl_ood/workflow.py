@@ -154,32 +154,35 @@ def train_from_files(
     Raises:
         ValueError: If a file is given twice (by path or by content), or ``resume`` would
             continue a run of other settings.
+        OutputLocked: If another live process is training into ``out``.
     """
     import pyro
 
     from ppl_ood.checkpoint import checkpoint_sha256, provenance
     from ppl_ood.inference.svi import train_family, train_vae
+    from ppl_ood.lock import output_lock
     from ppl_ood.models.vae import VAE
 
-    files = [str(f) for f in files]
-    prov = provenance(files)
-    refuse_duplicates(prov["files"])
-    check_resume(out, resume, _resume_request(model, cfg, prov, val_fraction, recon_vae),
-                 force=force_resume, restart=restart_on_mismatch)  # fmt: skip
-    train, val = load_rows(files).split(val_fraction, seed=cfg.seed)
-    if recon_vae:
-        from ppl_ood.models.io import load_vae
+    with output_lock(out, "--out", "ppl-ood train"):  # one writer per checkpoint
+        files = [str(f) for f in files]
+        prov = provenance(files)
+        refuse_duplicates(prov["files"])
+        check_resume(out, resume, _resume_request(model, cfg, prov, val_fraction, recon_vae),
+                     force=force_resume, restart=restart_on_mismatch)  # fmt: skip
+        train, val = load_rows(files).split(val_fraction, seed=cfg.seed)
+        if recon_vae:
+            from ppl_ood.models.io import load_vae
 
-        vae = load_vae(recon_vae)
-        train.images = reconstruct(vae, train.images, seed=cfg.seed)
-        val.images = reconstruct(vae, val.images, seed=cfg.seed + 1)
-        prov["recon_of_sha256"] = checkpoint_sha256(recon_vae)
-    if isinstance(model, VAE):
-        return train_vae(model, train, val, cfg, out_dir=out, resume=resume, provenance=prov)
-    pyro.set_rng_seed(cfg.seed)
-    return train_family(
-        model, train, val, cfg, out_dir=out, workers=workers, resume=resume, provenance=prov
-    )
+            vae = load_vae(recon_vae)
+            train.images = reconstruct(vae, train.images, seed=cfg.seed)
+            val.images = reconstruct(vae, val.images, seed=cfg.seed + 1)
+            prov["recon_of_sha256"] = checkpoint_sha256(recon_vae)
+        if isinstance(model, VAE):
+            return train_vae(model, train, val, cfg, out_dir=out, resume=resume, provenance=prov)
+        pyro.set_rng_seed(cfg.seed)
+        return train_family(
+            model, train, val, cfg, out_dir=out, workers=workers, resume=resume, provenance=prov
+        )
 
 
 #: Training settings that do not change what a run computes.

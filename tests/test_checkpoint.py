@@ -17,6 +17,7 @@ from ppl_ood.checkpoint import (
     load_checkpoint,
     provenance,
     save_checkpoint,
+    write_metadata,
 )
 from ppl_ood.models.families import FAMILIES, get_family
 from ppl_ood.models.io import load_family, load_vae, save_family, save_vae
@@ -87,7 +88,10 @@ def test_mismatching_tensors_refused(tmp_path):
     save_checkpoint(tmp_path, {"a": torch.zeros(2)}, {"kind": "test"})
     meta = json.loads((tmp_path / META_FILE).read_text())
     meta["tensors"]["a"]["shape"] = [3]
-    (tmp_path / META_FILE).write_text(json.dumps(meta))
+    (tmp_path / META_FILE).write_text(json.dumps(meta))  # edited: no longer matches its seal
+    with pytest.raises(CheckpointError, match="does not match its meta_sha256"):
+        load_checkpoint(tmp_path)
+    write_metadata(tmp_path, meta)  # edited on purpose and sealed again: the manifest check
     with pytest.raises(CheckpointError, match="tensor 'a' is float32\\[2\\]"):
         load_checkpoint(tmp_path)
     # a swapped tensor file (valid safetensors, other content) fails the hash check

@@ -7,8 +7,12 @@ cumulative.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import os
 import shutil
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -91,6 +95,12 @@ def test_training_never_replaces_another_kind(made, capsys):
     code, err = run(["train", "predictor", "--family", "bbb", "--data", made["data"], "--out",
                      made["root"]], capsys)  # fmt: skip
     assert code == 2 and "contains the input --data" in err
+    some = made["root"] / "some.h5"  # an existing file that is not an input: refused up front
+    some.write_bytes(b"keep me")
+    code, err = run(["train", "vae", "--data", made["data"], "--out", some], capsys)
+    assert code == 2 and "is a file; training writes a checkpoint *folder*" in err
+    assert some.read_bytes() == b"keep me"
+    some.unlink()
     assert tree_sha(made["det"]) == before
 
 
@@ -187,11 +197,13 @@ def test_workers_die_with_a_killed_parent(tmp_path):
 def _edited_copy(made, tmp_path, edit):
     import json
 
+    from ppl_ood.checkpoint import write_metadata
+
     ck = tmp_path / "ck"
     shutil.copytree(made["det"], ck)
     meta = json.loads((ck / "meta.json").read_text())
     edit(meta)
-    (ck / "meta.json").write_text(json.dumps(meta))
+    write_metadata(ck, meta)  # an edit on purpose, sealed again: the loader's own checks apply
     return ck
 
 
@@ -238,6 +250,8 @@ def test_a_file_without_motions_is_refused_plainly(made, capsys, tmp_path):
     write_motions(empty, arrays, {})
     code, err = run(["train", "vae", "--data", empty, "--out", tmp_path / "v"], capsys)
     assert code == 2 and "empty.h5 holds no motions" in err
+    code, err = run(["show", empty, "--out", tmp_path / "e.png"], capsys)
+    assert code == 2 and "holds no motions" in err and not (tmp_path / "e.png").exists()
 
 
 @pytest.mark.parametrize(
@@ -259,3 +273,173 @@ def test_a_scenario_with_spawn_or_objects_outside_the_walls_is_refused(tmp_path,
     )
     with pytest.raises(ScenarioError, match=message):
         get_env("mine", "train", [tmp_path])
+
+
+# One writer per output ------------------------------------------------------------------------
+
+
+def _generate(out, seed=0, motions=8, *extra):
+    return ["generate", "--scenario", "textures", "--env", "train_a", "--motions", motions,
+            "--seed", seed, "--shard-size", 4, "--no-progress", "--out", out, *extra]  # fmt: skip
+
+
+@contextlib.contextmanager
+def held_elsewhere(out):
+    """``out``'s lock held by another live process (yields its pid); SIGKILLed at the end."""
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import time; from ppl_ood.lock import output_lock\n"
+         f"with output_lock({str(out)!r}, command='ppl-ood test'):\n"
+         " print('held', flush=True); time.sleep(120)"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        yield holder.pid
+    finally:
+        holder.kill()
+        holder.wait(timeout=30)
+        holder.stdout.close()
+
+
+def test_a_second_writer_of_the_same_output_is_refused_naming_the_owner(made, capsys, tmp_path):
+    from ppl_ood.experiment import load_experiment, reproduce
+    from ppl_ood.lock import OutputLocked
+
+    ck = tmp_path / "det"
+    with held_elsewhere(ck) as pid:
+        code, err = run(["train", "predictor", "--family", "deterministic", "--data",
+                         made["data"], "--epochs", "1", "--out", ck], capsys)  # fmt: skip
+        assert code == 2 and f"--out: {ck} is being written by pid {pid} on host" in err
+        assert "(ppl-ood test, since" in err and not ck.exists()
+    data = tmp_path / "data"
+    final = data / "textures" / "train_a.h5"
+    with held_elsewhere(final):
+        code, err = run(_generate(data), capsys)
+        assert code == 2 and "is being written by pid" in err and not final.exists()
+    with held_elsewhere(tmp_path / "run"):
+        code, err = run(["reproduce", "textures", "--out", tmp_path / "run"], capsys)
+        assert code == 2 and "is being written by pid" in err
+        with pytest.raises(OutputLocked, match="--out: .*run is being written"):
+            reproduce(load_experiment("textures", "quick"), tmp_path / "run")  # the API, too
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_lock_left_by_a_killed_process_is_taken_over(tmp_path):
+    from ppl_ood.lock import lock_path, output_lock
+
+    out = tmp_path / "ck"
+    with held_elsewhere(out) as pid:
+        assert f'"pid": {pid}' in lock_path(out).read_text()
+    assert lock_path(out).exists()  # SIGKILL: no cleanup ran, the lock file stays
+    with output_lock(out):  # the kernel dropped the dead process's lock
+        assert f'"pid": {os.getpid()}' in lock_path(out).read_text()
+        with output_lock(out):  # reentrant within a process
+            pass
+        assert lock_path(out).exists()
+    assert not lock_path(out).exists()
+
+
+def test_two_generates_at_once_never_mix_their_shards(tmp_path):
+    out = tmp_path / "conc"
+    cmds = [[sys.executable, "-m", "ppl_ood.cli", *map(str, _generate(out, seed, 120))]
+            for seed in (1, 2)]  # fmt: skip
+    procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for c in cmds]  # fmt: skip
+    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+    for p in procs:
+        p.stderr.close()
+    codes = sorted(rc for rc, _ in results)
+    assert codes == [0, 2], results  # one wins, the other is refused (locked, or the file exists)
+    loser = next(err for rc, err in results if rc == 2)
+    assert "is being written by pid" in loser or "pass --overwrite" in loser
+    winner = 1 + [rc for rc, _ in results].index(0)
+    m = read_motions(out / "textures" / "train_a.h5")
+    assert m.attrs["seed"] == winner
+    assert m.attrs["crash_rate_2s"] == pytest.approx(m.collided[:, 7].mean())  # labels agree
+
+
+def test_assembly_uses_only_the_shards_this_run_wrote(tmp_path):
+    from ppl_ood.data import manifest as mf
+    from ppl_ood.data.generate import assemble, generate_env
+    from ppl_ood.sim.scenarios import get_env
+
+    spec = get_env("textures", "train_a")
+    out = tmp_path / "textures" / "train_a.h5"
+    generate_env(spec, 8, 0, out, shard_size=4, progress=False)
+    before = sha(out)
+    manifest = mf.read_json(mf.shard_dir_for(out) / mf.MANIFEST_NAME)
+    records = [mf.read_json(mf.shard_dir_for(out) / s["file"].replace(".h5", ".json"))
+               for s in manifest["shards"]]  # fmt: skip
+    other = tmp_path / "other" / "textures" / "train_a.h5"
+    generate_env(spec, 8, 5, other, shard_size=4, progress=False)  # another writer's shard 1
+    shutil.copy(mf.shard_dir_for(other) / "shard_00001.h5", mf.shard_dir_for(out))
+    with pytest.raises(DataFileError, match="shard_00001.h5: changed after this run wrote"):
+        assemble(spec, 0, out, records, manifest)
+    assert sha(out) == before
+
+
+# Outputs of generate and reproduce ------------------------------------------------------------
+
+
+def test_generate_replaces_data_only_with_overwrite_or_resume(capsys, tmp_path):
+    data = tmp_path / "data"
+    final = data / "textures" / "train_a.h5"
+    assert run(_generate(data), capsys)[0] == 0
+    first = sha(final)
+    code, err = run(_generate(data, 3), capsys)
+    assert code == 2 and "train_a.h5 exists; pass --overwrite" in err and sha(final) == first
+    assert run(_generate(data, 0, 8, "--resume"), capsys)[0] == 0 and sha(final) == first
+    code, err = run(_generate(data, 3, 8, "--resume", "--overwrite"), capsys)
+    assert code == 2 and "pass one" in err
+    assert run(_generate(data, 3, 8, "--overwrite"), capsys)[0] == 0 and sha(final) != first
+
+
+def test_generate_and_reproduce_never_write_into_a_foreign_folder(made, capsys, tmp_path):
+    before = tree_sha(made["det"]), sha(made["data"])
+    code, err = run(_generate(made["det"]), capsys)
+    assert code == 2 and "is or lies inside the checkpoint" in err
+    code, err = run(_generate(made["data"]), capsys)
+    assert code == 2 and "is a file" in err
+    for out, says in ((made["det"], "holds a predictor checkpoint"),
+                      (made["root"], "holds motions data"), (made["data"], "is a file")):
+        code, err = run(["reproduce", "textures", "--out", out], capsys)
+        assert code == 2 and says in err, err
+    assert (tree_sha(made["det"]), sha(made["data"])) == before
+    assert not (made["det"] / "config.json").exists() and not (made["root"] / "data").exists()
+
+
+def test_os_errors_name_the_option_and_the_fix(made, capsys, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    for argv in (
+        ["train", "predictor", "--family", "deterministic", "--data", made["data"], "--epochs", 1,
+         "--out", blocker / "ck"],
+        ["train", "vae", "--data", made["data"], "--epochs", 1, "--out", blocker / "vae"],
+        _predict(made, blocker / "p.json"),
+        ["reproduce", "textures", "--out", blocker / "run"],
+    ):  # fmt: skip
+        code, err = run(argv, capsys)
+        assert code == 2 and f"error: --out: {blocker} is a file, where a folder must be" in err
+        assert "choose another --out" in err and "Errno" not in err, err
+    assert blocker.read_text() == "not a folder"
+
+
+def test_show_grid_is_bounded(made, capsys, tmp_path):
+    code, err = run(["show", made["data"], "--rows", 100, "--cols", 100,
+                     "--out", tmp_path / "g.png"], capsys)  # fmt: skip
+    assert code == 2 and "--rows: at most 16" in err and not (tmp_path / "g.png").exists()
+
+
+def test_arrays_in_memory_are_checked_like_files():
+    from ppl_ood.data.loader import Motions
+
+    images = np.zeros((3, 36, 64, 3), np.uint8)
+    actions, labels = np.zeros((3, 16), np.float32), np.zeros((3, 16), np.float32)
+    labels[1, 4] = 1  # 1 then back to 0
+    with pytest.raises(ValueError, match="from_arrays: row 1 .* back to 0"):
+        Motions.from_arrays(images, actions, labels)
+    with pytest.raises(ValueError, match=r"actions: expected shape \(N, 16\) with N = 3"):
+        Motions.from_arrays(images, actions[:2], np.zeros((3, 16)))
+    actions[2, 0] = np.inf
+    with pytest.raises(ValueError, match="from_arrays: row 2 .* not finite"):
+        Motions.from_arrays(images, actions, np.zeros((3, 16)))

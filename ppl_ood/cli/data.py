@@ -3,8 +3,9 @@
 - ``ppl-ood scenarios [--scenarios-dir DIR]``: list scenarios and their environments, each with
   its one-line description (and the file of a user's scenario).
 - ``ppl-ood generate [--scenario S|all] [--env E|all] --motions N [--seed K] [--workers W]
-  --out DIR [--shard-size M] [--resume] [--drop-shards]``: write ``DIR/S/E.h5`` for every chosen
-  environment (shards in ``DIR/S/E.shards/``, kept for ``--resume``). Both names default to
+  --out DIR [--shard-size M] [--resume | --overwrite] [--drop-shards]``: write ``DIR/S/E.h5``
+  for every chosen environment (shards in ``DIR/S/E.shards/``, kept for ``--resume``); an
+  existing ``E.h5`` is replaced only with ``--overwrite``. Both names default to
   ``all``; ``--scenario all --env E`` takes environment E of every scenario that has one.
 - ``ppl-ood show PATH --out OUT``: a PNG grid of sample images of ``PATH`` (a ``.h5`` file, OUT a
   ``.png``), or of every motions file in the folder ``PATH`` (``DIR``: its ``S/E.h5``;
@@ -16,10 +17,14 @@ Heavy imports happen inside the handlers.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
 from ppl_ood.cli.common import add_scenarios_dir, extra_dirs
+
+#: The largest ``show --rows`` / ``--cols``.
+MAX_GRID = 16
 
 ALL = "all"
 CHANGED_NAMES = {"config_sha256": "the environment config", "code_sha256": "the simulator code"}
@@ -65,6 +70,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="keep finished shards of an earlier run with the same settings; redo the rest",
     )
     p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="generate existing E.h5 files again (without it, or --resume, they are refused)",
+    )
+    p.add_argument(
         "--drop-shards",
         action="store_true",
         help="delete the shard folders after assembly (no --resume afterwards)",
@@ -83,8 +93,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--out", type=Path, required=True, help="a .png (PATH a file) or a folder (PATH a folder)"
     )
-    p.add_argument("--rows", type=int, default=4, help="rows of the grid (default 4)")
-    p.add_argument("--cols", type=int, default=6, help="columns of the grid (default 6)")
+    p.add_argument(
+        "--rows", type=int, default=4, help=f"rows of the grid (default 4, at most {MAX_GRID})"
+    )
+    p.add_argument(
+        "--cols", type=int, default=6, help=f"columns of the grid (default 6, at most {MAX_GRID})"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the choice of images")
     p.set_defaults(handler=_show)
 
@@ -140,32 +154,42 @@ def resolve_specs(scenario: str, env: str, extra_dirs=None) -> list:
 
 
 def _generate(args: argparse.Namespace) -> int:
+    from ppl_ood.cli.guard import check_data_out
     from ppl_ood.data.generate import check_positive, check_seed, check_writable, generate_many
+    from ppl_ood.lock import output_lock
 
     check_positive(args.motions, "--motions")
     check_positive(args.workers, "--workers")
     check_positive(args.shard_size, "--shard-size")
     check_seed(args.seed)
     specs = resolve_specs(args.scenario, args.env, extra_dirs=extra_dirs(args))
+    if args.out.is_file():
+        raise ValueError(f"--out: {args.out} is a file; generate writes a data *folder* there")
     check_writable(args.out)
     jobs = [(spec, args.out / spec.scenario / f"{spec.name}.h5") for spec in specs]
+    if args.overwrite and args.resume:
+        raise ValueError("--overwrite and --resume: pass one (replace, or keep finished work)")
     for _, out in jobs:
         check_writable(out.parent)
-    print(
-        f"generating {args.motions} motions x {len(jobs)} environment(s), seed {args.seed}, "
-        f"shard size {args.shard_size}, {args.workers} worker(s) -> {args.out}",
-        file=sys.stderr,
-    )
-    results = generate_many(
-        jobs,
-        args.motions,
-        args.seed,
-        workers=args.workers,
-        resume=args.resume,
-        shard_size=args.shard_size,
-        progress=not args.no_progress,
-        keep_shards=not args.drop_shards,
-    )
+    with contextlib.ExitStack() as locks:  # checked and written by one writer
+        for _, out in jobs:
+            locks.enter_context(output_lock(out, "--out", "ppl-ood generate"))
+        check_data_out(args.out, [out for _, out in jobs], args.overwrite, args.resume)
+        print(
+            f"generating {args.motions} motions x {len(jobs)} environment(s), seed {args.seed}, "
+            f"shard size {args.shard_size}, {args.workers} worker(s) -> {args.out}",
+            file=sys.stderr,
+        )
+        results = generate_many(
+            jobs,
+            args.motions,
+            args.seed,
+            workers=args.workers,
+            resume=args.resume,
+            shard_size=args.shard_size,
+            progress=not args.no_progress,
+            keep_shards=not args.drop_shards,
+        )
     if args.resume:
         for res in results:
             name = f"{res['scenario']}/{res['env']}"
@@ -220,8 +244,13 @@ def _show(args: argparse.Namespace) -> int:
     from ppl_ood.data.figures import plot_grid
     from ppl_ood.data.generate import check_positive
 
-    check_positive(args.rows, "--rows")
-    check_positive(args.cols, "--cols")
+    for arg, value in (("--rows", args.rows), ("--cols", args.cols)):
+        check_positive(value, arg)
+        if value > MAX_GRID:
+            raise ValueError(
+                f"{arg}: at most {MAX_GRID} (a grid of {MAX_GRID} x {MAX_GRID} images is already "
+                f"{MAX_GRID * 64} x {MAX_GRID * 36} pixels), got {value}"
+            )
     path, out = args.path, args.out
     if path.is_dir():
         # DIR (holding S/E.h5) or DIR/S (holding E.h5); never the shards in E.shards/
@@ -243,8 +272,14 @@ def _show(args: argparse.Namespace) -> int:
         targets = [(path, out)]
     else:
         raise FileNotFoundError(f"PATH: {path} does not exist; pass a FILE.h5 or a folder")
-    from ppl_ood.data.storage import crash_shares
+    from ppl_ood.data.storage import crash_shares, num_motions
 
+    for src, _ in targets:  # all checked before any figure is written
+        if num_motions(src) == 0:
+            raise ValueError(
+                f"PATH: {src} holds no motions, so there is nothing to show; generate some with "
+                "`ppl-ood generate --motions N` (N >= 1)"
+            )
     for src, dst in targets:
         plot_grid(src, dst, rows=args.rows, cols=args.cols, seed=args.seed)
         shares = crash_shares(src)

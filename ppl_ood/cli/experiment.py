@@ -26,7 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "skips finished stages. Prints the Table-I style tables (DIR/table.md).",
     )
     p.add_argument("experiment", nargs="?", help="textures | obstacles | building | FILE.toml")
-    p.add_argument("--preset", default="quick", help="quick (<= 15 min) | paper (default quick)")
+    p.add_argument(
+        "--preset", default="quick", help="quick (<= 15 min) | converged | paper (default quick)"
+    )
     p.add_argument("--seeds", type=int, default=1, help="training seeds 0..N-1 (default 1)")
     p.add_argument("--out", type=Path, default=None, help="run folder DIR")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
@@ -38,7 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
+    from ppl_ood.cli.guard import check_run_out
     from ppl_ood.experiment import list_experiments, load_experiment, reproduce
+    from ppl_ood.lock import output_lock
 
     if args.list:
         for name in list_experiments():
@@ -55,7 +59,10 @@ def _reproduce(args: argparse.Namespace) -> int:
         overrides=None if args.precision is None else {"precision": args.precision},
     )
     t0 = time.perf_counter()
-    reproduce(cfg, args.out, seeds=args.seeds, workers=args.workers, progress=not args.no_progress)
+    with output_lock(args.out, "--out", "ppl-ood reproduce"):  # checked and written by one writer
+        check_run_out(args.out)
+        reproduce(cfg, args.out, seeds=args.seeds, workers=args.workers,
+                  progress=not args.no_progress)  # fmt: skip
     print((args.out / "table.md").read_text())
     print(f"ppl-ood reproduce: {cfg.name} ({cfg.preset}) in {time.perf_counter() - t0:.0f} s; "
           f"run folder {args.out}", file=sys.stderr)  # fmt: skip

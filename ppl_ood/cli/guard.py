@@ -6,7 +6,11 @@ Every command that writes resolves its inputs and its output to real paths first
   an input inside it;
 * an output of another kind (a dataset or a checkpoint where a prediction goes, a predictor
   checkpoint where a VAE goes, ...), whatever the flags;
-* an existing output of the same kind without ``--overwrite`` (or, for training, ``--resume``).
+* an existing output of the same kind without ``--overwrite`` (or, for training and
+  generation, ``--resume``).
+
+A second writer of the same output, while the first runs, is refused by the output's lock
+(:mod:`ppl_ood.lock`).
 """
 
 from __future__ import annotations
@@ -59,8 +63,8 @@ def _kind_of_folder(folder: Path) -> str | None:
             return str(json.loads(meta.read_text()).get("kind", "other"))
         except (OSError, ValueError):
             return "other"
-    if (folder / "resume" / "meta.json").is_file():
-        return "resume"
+    if (folder / "resume" / "meta.json").is_file() or (folder / "train_request.json").is_file():
+        return "resume"  # an interrupted training run (killed before or after its first epoch)
     if any(folder.rglob("*.h5")):
         return "data"
     return "other" if any(folder.iterdir()) else None
@@ -125,5 +129,76 @@ def check_prediction_out(out: Path, overwrite: bool) -> None:
     if not overwrite:
         raise ValueError(
             f"--out: {out} already holds predictions; pass --overwrite to replace them, or "
+            "choose another --out"
+        )
+
+
+def check_run_out(out: Path) -> None:
+    """Refuse a ``reproduce --out`` that is not a run folder (or a new or empty folder).
+
+    A run folder is recognised by its ``config.json`` of an experiment; whether its settings are
+    those of this call is checked by the run itself (:meth:`Run.write_config`), which resumes it
+    when they are.
+
+    Raises:
+        ValueError: On a file, a checkpoint, a motions dataset or any other non-empty folder.
+    """
+    if out.is_file():
+        raise ValueError(f"--out: {out} is a file; reproduce writes a run *folder* there")
+    if not out.is_dir():
+        return
+    config = out / "config.json"
+    if config.is_file():
+        try:
+            if "experiment" in json.loads(config.read_text()):
+                return
+        except (OSError, ValueError, UnicodeDecodeError):
+            pass
+    kind = _kind_of_folder(out)
+    if kind is None:
+        return
+    names = {"vae": "a VAE checkpoint", "family": "a predictor checkpoint", "data": "motions data",
+             "resume": "an interrupted training run"}  # fmt: skip
+    raise ValueError(
+        f"--out: {out} holds {names.get(kind, 'files that are not a run folder')}; a run folder "
+        "must be new, empty, or an earlier run of `ppl-ood reproduce`: choose another --out "
+        "(nothing was written)"
+    )
+
+
+def check_data_out(out: Path, finals: Iterable[Path], overwrite: bool, resume: bool) -> None:
+    """Refuse a ``generate --out`` that would write into something else, or replace data silently.
+
+    Args:
+        out: The data folder ``DIR``.
+        finals: The final files the call would write (``DIR/S/E.h5``).
+        overwrite: ``--overwrite`` was given.
+        resume: ``--resume`` was given (finished files are kept, not replaced).
+
+    Raises:
+        ValueError: On a file, a checkpoint folder (or a folder inside one), a run folder's root,
+            or an existing final file without ``--overwrite`` / ``--resume``.
+    """
+    if out.is_file():
+        raise ValueError(f"--out: {out} is a file; generate writes a data *folder* there")
+    for folder in (out, *_real(out).parents):
+        if (folder / "meta.json").is_file():
+            raise ValueError(
+                f"--out: {out} is or lies inside the checkpoint {folder}; writing data there "
+                "would mix it with the model: choose another --out (nothing was written)"
+            )
+    if (out / "config.json").is_file() and (out / "data").is_dir():
+        raise ValueError(
+            f"--out: {out} is a run folder of `ppl-ood reproduce`; its data lives in {out}/data "
+            "and is written by the run: choose another --out (nothing was written)"
+        )
+    if overwrite or resume:
+        return
+    existing = [str(f) for f in finals if f.exists()]
+    if existing:
+        raise ValueError(
+            f"--out: {existing[0]} exists"
+            + (f" (and {len(existing) - 1} more)" if len(existing) > 1 else "")
+            + "; pass --overwrite to generate it again, --resume to keep finished work, or "
             "choose another --out"
         )

@@ -154,6 +154,7 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
     import torch
 
     from ppl_ood.inference.svi import TrainConfig
+    from ppl_ood.lock import output_lock
     from ppl_ood.workflow import build_model, train_from_files
 
     for opt in ("epochs", "workers", "batch_size"):
@@ -162,17 +163,18 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
     model = build_model(name, args.seed, options)  # an unknown name or option fails here
     _check_files(args.data)
     refuse_overlap(args.out, "--out", [("--data", d) for d in args.data])
-    check_checkpoint_out(args.out, "vae" if name == "vae" else "predictor", args.overwrite,
-                         args.resume)  # fmt: skip
     torch.set_num_threads(1)
     cfg = TrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, patience=args.patience,
         seed=args.seed, precision=args.precision, progress=not args.no_progress,
     )  # fmt: skip
-    rec = train_from_files(
-        model, args.data, args.out, cfg, val_fraction=args.val_fraction, resume=args.resume,
-        workers=args.workers, force_resume=args.force_resume,
-    )  # fmt: skip
+    with output_lock(args.out, "--out", "ppl-ood train"):  # checked and written by one writer
+        check_checkpoint_out(args.out, "vae" if name == "vae" else "predictor", args.overwrite,
+                             args.resume)  # fmt: skip
+        rec = train_from_files(
+            model, args.data, args.out, cfg, val_fraction=args.val_fraction, resume=args.resume,
+            workers=args.workers, force_resume=args.force_resume,
+        )  # fmt: skip
     extra = {} if name == "vae" else {"family": model.family_name}
     print(json.dumps({"out": str(args.out), **extra, **_brief(rec)}))
     return 0

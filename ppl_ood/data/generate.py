@@ -14,6 +14,7 @@ workers. See :mod:`ppl_ood.data.manifest` for the shard folder and ``--resume``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -39,10 +40,12 @@ from ppl_ood.data.storage import (
     DATASETS,
     SCHEMA_VERSION,
     AtomicH5,
+    DataFileError,
     file_sha256,
     read_motions,
     write_motions,
 )
+from ppl_ood.lock import output_lock
 from ppl_ood.sim.car import CRASH_STEP_2S
 
 __all__ = [  # check_* and shard_spawn_keys are re-exported for the CLI and the tests
@@ -225,6 +228,9 @@ def assemble(spec, seed: int, out_path: Path, records: list[dict], header: dict)
 
     Returns:
         ``{"file", "sha256", "motions"}`` of the written file (for the manifest).
+
+    Raises:
+        DataFileError: If a shard's file no longer has its record's SHA-256 (nothing written).
     """
     folder = mf.shard_dir_for(out_path)
     n = sum(r["motions"] for r in records)
@@ -242,7 +248,13 @@ def assemble(spec, seed: int, out_path: Path, records: list[dict], header: dict)
     with AtomicH5(out_path, n, attrs) as h5:
         start = 0
         for record in records:
-            part = read_motions(folder / record["file"])
+            shard = folder / record["file"]
+            if file_sha256(shard) != record["sha256"]:  # only the shards this run wrote or kept
+                raise DataFileError(
+                    f"{shard}: changed after this run wrote (or checked) it, e.g. by another "
+                    f"writer; {out_path} was not written: rerun with --resume"
+                )
+            part = read_motions(shard)
             for name in DATASETS:
                 h5.write(name, start, getattr(part, name))
             start += len(part)
@@ -350,40 +362,43 @@ def generate_many(
                     f"--out: {path} exists and is not a {kind}; move it away or choose "
                     "another --out"
                 )
-    t0 = time.time()
-    plans = [_plan_env(spec, motions, seed, out, shard_size, resume) for spec, out in jobs]
-    tasks, owners = [], []
-    for plan in plans:
-        for exp in plan.expected:
-            if exp["id"] not in plan.records:
-                path = plan.folder / f"{mf.shard_name(exp['id'])}.h5"
-                spawn_key = tuple(exp["spawn_key"])
-                tasks.append((exp["id"], seed, spawn_key, plan.spec, exp["motions"], str(path)))
-                owners.append(plan)
+    with contextlib.ExitStack() as locks:  # one writer per final file and its shards
+        for _, out in jobs:
+            locks.enter_context(output_lock(out, "--out", "ppl-ood generate"))
+        t0 = time.time()
+        plans = [_plan_env(spec, motions, seed, out, shard_size, resume) for spec, out in jobs]
+        tasks, owners = [], []
+        for plan in plans:
+            for exp in plan.expected:
+                if exp["id"] not in plan.records:
+                    path = plan.folder / f"{mf.shard_name(exp['id'])}.h5"
+                    spawn_key = tuple(exp["spawn_key"])
+                    tasks.append((exp["id"], seed, spawn_key, plan.spec, exp["motions"], str(path)))
+                    owners.append(plan)
 
-    def on_result(index: int, record: dict) -> None:  # in this process, as each shard ends
-        plan = owners[index]
-        plan.records[record["id"]] = record
-        plan.write_manifest()
+        def on_result(index: int, record: dict) -> None:  # in this process, as each shard ends
+            plan = owners[index]
+            plan.records[record["id"]] = record
+            plan.write_manifest()
 
-    try:
-        run_tasks(
-            generate_shard,
-            tasks,
-            workers=workers,
-            desc="shards",
-            progress=progress,
-            on_result=on_result,
-        )
-    finally:
-        close_cached_world()  # the in-process World of workers=1
-    t_generated = time.time()
-    results = [_finish(plan, seed, keep_shards) for plan in plans]
-    t_end = time.time()
-    for res in results:
-        res["seconds"] = t_end - t0  # wall time of the whole call (shared by all its jobs)
-        res["generate_seconds"] = t_generated - t0
-    return results
+        try:
+            run_tasks(
+                generate_shard,
+                tasks,
+                workers=workers,
+                desc="shards",
+                progress=progress,
+                on_result=on_result,
+            )
+        finally:
+            close_cached_world()  # the in-process World of workers=1
+        t_generated = time.time()
+        results = [_finish(plan, seed, keep_shards) for plan in plans]
+        t_end = time.time()
+        for res in results:
+            res["seconds"] = t_end - t0  # wall time of the whole call (shared by all its jobs)
+            res["generate_seconds"] = t_generated - t0
+        return results
 
 
 def generate_env(

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ppl_ood.data.storage import DataFileError, read_motions
+from ppl_ood.data.storage import DataFileError, check_values, read_motions
 from ppl_ood.sim.car import HORIZON, IMAGE_SHAPE
 
 
@@ -70,7 +70,8 @@ class Motions:
             The :class:`Motions`, images as float32 (N, 3, 36, 64) in [0, 1].
 
         Raises:
-            ValueError: If ``images`` is not uint8 (N, 36, 64, 3) or the lengths differ.
+            ValueError: If ``images`` is not uint8 (N, 36, 64, 3), the shapes differ, an action
+                is outside [-1, 1] or not finite, or labels are not cumulative 0/1.
         """
         images = torch.as_tensor(np.asarray(images))
         if images.dtype != torch.uint8 or tuple(images.shape[1:]) != tuple(IMAGE_SHAPE):
@@ -80,9 +81,18 @@ class Motions:
                 "convert with np.asarray(x, dtype=np.uint8)"
             )
         n = images.shape[0]
+        for name, value in (("actions", actions), ("collided", collided)):
+            shape = tuple(np.shape(value))
+            if shape != (n, HORIZON):
+                raise ValueError(
+                    f"{name}: expected shape (N, {HORIZON}) with N = {n} (the images), got {shape}"
+                )
+        actions, collided = np.asarray(actions), np.asarray(collided)
+        check_values(actions, collided, "from_arrays", fix="pass actions in [-1, 1] and "
+                     "cumulative 0/1 labels (once 1, always 1)")  # fmt: skip
         x = images.permute(0, 3, 1, 2).to(torch.float32).div_(255.0).contiguous()  # (N, 3, 36, 64)
-        a = torch.as_tensor(np.asarray(actions), dtype=torch.float32)  # (N, 16)
-        y = torch.as_tensor(np.asarray(collided), dtype=torch.float32)  # (N, 16)
+        a = torch.as_tensor(actions, dtype=torch.float32)  # (N, 16)
+        y = torch.as_tensor(collided, dtype=torch.float32)  # (N, 16)
         if env is None:
             e = torch.zeros(n, dtype=torch.int64)
         else:

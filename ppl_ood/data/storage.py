@@ -18,10 +18,16 @@ attribution: :attr:`MotionArrays.has_attribution` is False) and root attributes 
 and the provenance of :func:`provenance_attrs`). Files are written with ``track_times=False`` and
 fixed chunking/compression, so the same arrays and attributes give the same bytes. Readers never
 unpickle anything.
+
+Every file written since the attribute existed carries ``content_sha256``: the SHA-256 of its
+other attributes (canonical JSON) and of every dataset's bytes. :func:`read_motions` of a whole
+file checks it, so a flipped byte that still decompresses, or an edit by hand, is refused
+(reads of selected rows, and files without the attribute, are not checked).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Mapping
@@ -71,6 +77,10 @@ COMPRESSION_OPTS = 1
 
 class DataFileError(ValueError):
     """A motions file that is missing, unreadable or does not follow the data contract."""
+
+
+#: What h5py raises on a corrupt file past its superblock (a damaged header, B-tree or filter).
+H5_ERRORS = (OSError, KeyError, RuntimeError, ValueError, TypeError, UnicodeDecodeError)
 
 
 @dataclass
@@ -177,6 +187,41 @@ def _attr_value(value: Any) -> Any:
     return value
 
 
+CONTENT_ATTR = "content_sha256"
+"""The root attribute that seals a file's attributes and datasets."""
+
+_BLOCK = 4096  # motions per block when hashing a stored dataset
+
+
+def _attrs_json(attrs: Mapping[str, Any]) -> bytes:
+    """The attributes (but the seal) as canonical JSON, as :func:`_decode_attrs` gives them."""
+    body = {k: v for k, v in attrs.items() if k != CONTENT_ATTR}
+
+    def default(obj: Any) -> Any:
+        return obj.tolist() if hasattr(obj, "tolist") else str(obj)
+
+    return json.dumps(body, sort_keys=True, separators=(",", ":"), default=default).encode()
+
+
+def content_sha256(attrs: Mapping[str, Any], arrays: Mapping[str, Any]) -> str:
+    """The seal of a motions file: SHA-256 of its attributes and datasets (in contract order).
+
+    Args:
+        attrs: The decoded root attributes (the seal itself is left out).
+        arrays: name -> array or h5py dataset (hashed in blocks of rows).
+    """
+    h = hashlib.sha256(_attrs_json(attrs))
+    for name, (dtype, _) in DATASETS.items():
+        if name not in arrays:
+            continue
+        data = arrays[name]
+        h.update(name.encode())
+        for start in range(0, len(data), _BLOCK):
+            block = np.ascontiguousarray(data[start : start + _BLOCK], dtype=dtype)
+            h.update(memoryview(block).cast("B"))
+    return h.hexdigest()
+
+
 def write_motions(path: str | Path, arrays: Mapping[str, np.ndarray], attrs: Mapping) -> Path:
     """Write one motions file atomically (temporary file, then ``os.replace``).
 
@@ -242,6 +287,9 @@ class AtomicH5:
     def __exit__(self, exc_type, exc, tb) -> None:
         assert self._file is not None
         try:
+            if exc_type is None:  # seal what was written, read back from the file itself
+                f = self._file
+                f.attrs[CONTENT_ATTR] = content_sha256(_decode_attrs(f.attrs), f)
             self._file.close()
         finally:
             self._file = None
@@ -290,6 +338,14 @@ def open_motions(path: str | Path) -> h5py.File:
                 f"{READABLE_VERSIONS}; {REGENERATE} with this version of ppl-ood"
             )
         check_arrays({k: f[k] for k in DATASETS if k in f}, where=str(path), version=int(version))
+    except DataFileError:
+        f.close()
+        raise
+    except H5_ERRORS as err:  # a corrupt header, attribute or link inside an openable file
+        f.close()
+        raise DataFileError(
+            f"{path}: corrupt HDF5 structure ({type(err).__name__}: {err}); {REGENERATE}"
+        ) from None
     except BaseException:
         f.close()
         raise
@@ -354,24 +410,39 @@ def read_motions(path: str | Path, rows: slice | np.ndarray | None = None) -> Mo
 
     Raises:
         FileNotFoundError, DataFileError: As :func:`open_motions`; also when the data itself
-            cannot be decompressed (a file truncated inside a dataset), or its values break the
-            contract (:func:`check_values`: the message names the first bad row).
+            cannot be decompressed (a file truncated inside a dataset), its values break the
+            contract (:func:`check_values`: the message names the first bad row), or a whole
+            file does not match its ``content_sha256``.
     """
     with open_motions(path) as f:
         sel = slice(None) if rows is None else rows
         try:
             arrays = {name: np.asarray(f[name][sel]) for name in DATASETS if name in f}
-        except OSError as err:
+            attrs = _decode_attrs(f.attrs)
+        except DataFileError:
+            raise
+        except H5_ERRORS as err:
             raise DataFileError(
                 f"{path}: cannot read the data (truncated or corrupt: {err}); {REGENERATE}"
             ) from None
         row_ids = np.arange(int(f["actions"].shape[0]))[sel]
         check_values(arrays["actions"], arrays["collided"], str(path), row_ids)
-        return MotionArrays(**arrays, attrs=_decode_attrs(f.attrs))
+        seal = attrs.get(CONTENT_ATTR)
+        if rows is None and seal is not None and attrs.get("schema_version") == SCHEMA_VERSION:
+            if content_sha256(attrs, arrays) != seal:
+                raise DataFileError(
+                    f"{path}: its data or attributes do not match its {CONTENT_ATTR} (corrupted, "
+                    f"or edited by hand); {REGENERATE}"
+                )
+        return MotionArrays(**arrays, attrs=attrs)
 
 
 def check_values(
-    actions: np.ndarray, collided: np.ndarray, where: str, rows: np.ndarray | None = None
+    actions: np.ndarray,
+    collided: np.ndarray,
+    where: str,
+    rows: np.ndarray | None = None,
+    fix: str = REGENERATE,
 ) -> None:
     """Refuse actions outside [-1, 1] (or not finite) and labels that are not cumulative 0/1.
 
@@ -380,6 +451,7 @@ def check_values(
         collided: (N, 16) labels: each 0 or 1, and once 1 always 1 (the car stays crashed).
         where: The file, for the message.
         rows: (N,) the rows' indices in the file (for the message); ``arange(N)`` if None.
+        fix: What the message suggests.
 
     Raises:
         DataFileError: Naming the file, the first bad row and what is wrong with it.
@@ -391,7 +463,7 @@ def check_values(
         if len(bad):
             r = bad[0]
             raise DataFileError(
-                f"{where}: row {int(rows[r])} (and {len(bad) - 1} more) {what}; {REGENERATE}"
+                f"{where}: row {int(rows[r])} (and {len(bad) - 1} more) {what}; {fix}"
             )
 
     a = np.asarray(actions, dtype=np.float64)

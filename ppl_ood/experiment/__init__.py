@@ -47,19 +47,23 @@ def reproduce(
 
     Raises:
         ValueError: On bad arguments, or if ``out`` holds a run of another config.
+        OutputLocked: If another live process is writing the run folder ``out``.
     """
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds (--seeds): must be a positive integer, got {seeds!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers (--workers): must be a positive integer, got {workers!r}")
+    from ppl_ood.lock import output_lock
+
     run = Run(cfg, Path(out), workers=workers, progress=progress)
-    run.write_config()
-    run.data()
-    for seed in range(seeds):
-        run.train(seed)
-        run.predict(seed)
-    run.drives()
-    return write_report(run)
+    with output_lock(run.root, "--out", "ppl-ood reproduce"):  # one writer per run folder
+        run.write_config()
+        run.data()
+        for seed in range(seeds):
+            run.train(seed)
+            run.predict(seed)
+        run.drives()
+        return write_report(run)
 
 
 __all__ = [

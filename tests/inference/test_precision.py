@@ -106,7 +106,8 @@ def test_checkpoint_without_precision_counts_as_fp32(tmp_path):
     cfg = TrainConfig(epochs=1, batch_size=16, progress=False)
     train_vae(vae, train, val, cfg, out_dir=out)
     meta = json.loads((out / "meta.json").read_text())
-    meta["train_config"].pop("precision")
+    meta["train_config"].pop("precision")  # what a checkpoint from before the option holds
+    meta.pop("meta_sha256")  # and before the seal
     (out / "meta.json").write_text(json.dumps(meta))
     spec = {"out": str(out), "train_files": [], "vae": None}
     meta_prov = meta.get("provenance") or {}

@@ -1,0 +1,141 @@
+"""Killed at a random point, resumed: nothing lost, and the result equals an uninterrupted run.
+
+Each test times one uninterrupted run of a command in a subprocess, then starts it again and
+SIGKILLs its whole process group (the command and its workers) after delays drawn from a seeded
+generator over that run's length, resumes it, and compares the final files with the
+uninterrupted run's, byte for byte (datasets, checkpoint tensors) or value for value (a run's
+metrics). A delay past the end simply lets the run finish (the resume then changes nothing).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from ppl_ood.cli import main
+
+KILLS = 3  # random kill points per command
+RNG_SEED = 2026
+
+
+def sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def timed(cmd):
+    """Run ``cmd`` to the end; return its wall time."""
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def killed_after(cmd, delay):
+    """Start ``cmd``, SIGKILL its process group after ``delay`` s; True if it was still running."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)  # fmt: skip
+    try:
+        proc.wait(timeout=delay)
+        return False
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        return True
+
+
+def delays(total, n=KILLS, seed=RNG_SEED):
+    """``n`` kill points in (0.2, 1.0) of an uninterrupted run's wall time ``total``, seeded."""
+    return np.random.default_rng(seed).uniform(0.2, 1.0, n) * total
+
+
+def cli(*args):
+    return [sys.executable, "-m", "ppl_ood.cli", *map(str, args)]
+
+
+def test_generate_killed_anywhere_then_resumed_gives_the_same_bytes(tmp_path):
+    def gen(out, *extra):
+        return ["generate", "--scenario", "textures", "--env", "train_a", "--motions", 60,
+                "--seed", 3, "--shard-size", 6, "--workers", 2, "--no-progress", "--out", out,
+                *extra]  # fmt: skip
+
+    ref = tmp_path / "ref"
+    total = timed(cli(*gen(ref)))
+    want = sha(ref / "textures" / "train_a.h5")
+    killed = 0
+    for i, delay in enumerate(delays(total)):
+        out = tmp_path / f"k{i}"
+        killed += killed_after(cli(*gen(out)), delay)
+        assert main([str(a) for a in gen(out, "--resume")]) == 0
+        assert sha(out / "textures" / "train_a.h5") == want, f"kill at {delay:.2f} s"
+    assert killed >= 1  # at least one kill landed inside the run
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    from ppl_ood.data.generate import generate_env
+    from ppl_ood.sim.scenarios import get_env
+
+    path = tmp_path_factory.mktemp("kr") / "train_a.h5"
+    generate_env(get_env("textures", "train_a"), 64, 0, path, progress=False)
+    return path
+
+
+@pytest.mark.parametrize("family", ["bbb", "bootstrap"])
+def test_training_killed_anywhere_then_resumed_gives_the_same_tensors(data, tmp_path, family):
+    def argv(out, *extra):
+        a = ["train", "predictor", "--family", family, "--data", data, "--epochs", 4,
+             "--batch-size", 16, "--no-progress", "--out", out, *extra]  # fmt: skip
+        return a + (["--members", 2, "--workers", 1] if family == "bootstrap" else [])
+
+    ref = tmp_path / "ref"
+    total = timed(cli(*argv(ref)))
+    want = sha(ref / "model.safetensors")
+    losses = json.loads((ref / "meta.json").read_text())["record"]["losses"]
+    killed = 0
+    for i, delay in enumerate(delays(total)):
+        out = tmp_path / f"k{i}"
+        killed += killed_after(cli(*argv(out)), delay)
+        assert main([str(a) for a in argv(out, "--resume")]) == 0
+        assert sha(out / "model.safetensors") == want, f"kill at {delay:.2f} s"
+        assert json.loads((out / "meta.json").read_text())["record"]["losses"] == losses
+    assert killed >= 1
+
+
+@pytest.mark.slow
+def test_reproduce_killed_anywhere_then_rerun_gives_the_same_metrics(tmp_path):
+    """``pytest -m slow tests/test_kill_resume.py`` (about 5 min on 2 cores)."""
+    tiny = json.dumps({"motions": 48, "predictor_epochs": 2, "samples": 3, "test_motions": 24,
+                       "train_eval_motions": 12, "nll_samples": 2, "vae": {"epochs": 2},
+                       "families": {"bootstrap": {"num_members": 2}},
+                       "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4}},
+                       "recon_images": 2, "latent_images": 4, "latent_samples": 3})  # fmt: skip
+    code = ("import json, sys; from ppl_ood.experiment import load_experiment, reproduce\n"
+            f"reproduce(load_experiment('textures', 'quick', json.loads({tiny!r})), sys.argv[1],"
+            " progress=False)")  # fmt: skip
+
+    def metrics(out):  # every measured value but the wall times (seconds_per_*)
+        def drop_times(x):
+            if isinstance(x, dict):
+                return {k: drop_times(v) for k, v in x.items() if not k.startswith("seconds")}
+            return [drop_times(v) for v in x] if isinstance(x, list) else x
+
+        sets = json.loads((out / "metrics.json").read_text())["sets"]
+        return json.dumps(drop_times(sets), sort_keys=True)
+
+    ref = tmp_path / "ref"
+    total = timed([sys.executable, "-c", code, str(ref)])
+    killed = 0
+    for i, delay in enumerate(delays(total, n=2)):
+        out = tmp_path / f"k{i}"
+        killed += killed_after([sys.executable, "-c", code, str(out)], delay)
+        subprocess.run([sys.executable, "-c", code, str(out)], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+        assert metrics(out) == metrics(ref), f"kill at {delay:.2f} s"
+    assert killed >= 1
