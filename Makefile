@@ -26,7 +26,7 @@ run: install
 	$(BIN)/ppl-ood reproduce textures --preset quick --seeds 1 --workers 2 --out $(RUN_DIR)
 
 data: install
-	$(BIN)/ppl-ood generate --scenario all --env all --motions 200 --seed 0 --workers 2 --out $(DATA_DIR)/data
+	$(BIN)/ppl-ood generate --scenario all --env all --motions 200 --seed 0 --workers 2 --resume --out $(DATA_DIR)/data
 	$(BIN)/ppl-ood show $(DATA_DIR)/data --out $(DATA_DIR)/figures
 
 test: install

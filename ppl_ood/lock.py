@@ -35,13 +35,17 @@ _HELD: dict[str, int] = {}
 
 
 class OutputLocked(RuntimeError):
-    """Another live process is writing the same output."""
+    """Another live process is writing the same output (or its lock file cannot be made)."""
 
 
 def lock_path(out: str | Path) -> Path:
-    """The lock file of output ``out``: ``out.lock`` beside it."""
-    out = Path(out)
+    """The lock file of output ``out``: ``out.lock`` beside it (``out`` resolved first)."""
+    out = Path(out).expanduser().resolve()
     return out.with_name(out.name + ".lock")
+
+
+#: errno values of a filesystem without advisory locks: the writer goes on unlocked.
+_NO_LOCKS = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
 
 
 def _owner_text(path: Path) -> str:
@@ -68,7 +72,7 @@ class output_lock:  # noqa: N801 - used as a context manager, like open()
     """
 
     def __init__(self, out: str | Path, arg: str = "--out", command: str | None = None) -> None:
-        self.out = Path(out)
+        self.out = Path(out).expanduser().resolve()
         self.arg = arg
         self.command = command or " ".join(["ppl-ood", *sys.argv[1:3]]).strip()
         self.path = lock_path(self.out)
@@ -76,15 +80,52 @@ class output_lock:  # noqa: N801 - used as a context manager, like open()
         self._key: str | None = None
 
     def __enter__(self) -> output_lock:
+        if self._key is not None:
+            raise RuntimeError("output_lock: this lock object is already held; make another")
         if fcntl is None:  # pragma: no cover - no advisory locks here: nothing to hold
             return self
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        key = str(self.path.resolve())
+        key = str(self.path)
         if key in _HELD:  # this process holds it already (an outer block)
             _HELD[key] += 1
             self._key = key
             return self
-        for _ in range(100):  # retry only if the file was replaced under us
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = self._acquire()
+        except OSError as err:
+            if err.errno in _NO_LOCKS:  # pragma: no cover - a filesystem without flock
+                return self
+            blocker = next((a for a in self.out.parents if a.is_file()), None)
+            if blocker is not None:
+                raise OutputLocked(
+                    f"{self.arg}: {blocker} is a file, where a folder must be; choose another "
+                    f"{self.arg}"
+                ) from None
+            raise OutputLocked(
+                f"{self.arg}: cannot create the lock file {self.path} ({err.strerror}); the "
+                f"folder above {self.out} must be writable: choose another {self.arg}"
+            ) from None
+        try:
+            owner = {
+                "pid": os.getpid(),
+                "host": socket.gethostname(),
+                "command": self.command,
+                "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+            }
+            os.ftruncate(fd, 0)
+            os.write(fd, json.dumps(owner).encode())
+            os.fsync(fd)
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd = fd
+        self._key = key
+        _HELD[key] = 1
+        return self
+
+    def _acquire(self) -> int:
+        """Open and flock the lock file (retrying if it was replaced under us); its fd."""
+        for _ in range(100):
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -101,23 +142,9 @@ class output_lock:  # noqa: N801 - used as a context manager, like open()
             except FileNotFoundError:
                 same = False
             if same:
-                break
+                return fd
             os.close(fd)
-        else:  # pragma: no cover - 100 replacements in a row
-            raise OutputLocked(f"{self.arg}: could not lock {self.path}; try again")
-        owner = {
-            "pid": os.getpid(),
-            "host": socket.gethostname(),
-            "command": self.command,
-            "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-        }
-        os.ftruncate(fd, 0)
-        os.write(fd, json.dumps(owner).encode())
-        os.fsync(fd)
-        self._fd = fd
-        self._key = key
-        _HELD[key] = 1
-        return self
+        raise OutputLocked(f"{self.arg}: could not lock {self.path}; try again")  # pragma: no cover
 
     def __exit__(self, *exc) -> None:
         if self._key is not None:
@@ -127,8 +154,11 @@ class output_lock:  # noqa: N801 - used as a context manager, like open()
             self._key = None
         if self._fd is None:
             return
-        try:
-            self.path.unlink(missing_ok=True)  # while still held: no one can be in between
+        try:  # while still held, and only if the file is still ours
+            if os.fstat(self._fd).st_ino == os.stat(self.path).st_ino:
+                self.path.unlink()
+        except OSError:
+            pass
         finally:
             os.close(self._fd)  # releases the flock
             self._fd = None

@@ -125,7 +125,7 @@ def test_pickle_disguised_as_checkpoint_is_never_run(tmp_path, where):
 
         meta = json.loads((ckpt / META_FILE).read_text())
         meta["tensor_sha256"] = hashlib.sha256(payload).hexdigest()
-        (ckpt / META_FILE).write_text(json.dumps(meta))
+        write_metadata(ckpt, meta)  # and seals meta.json again: the tensor file is parsed
     with pytest.raises(CheckpointError):
         load_family(ckpt)
     assert not marker.exists()

@@ -26,8 +26,9 @@ def sha(path):
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def tree_sha(folder):
-    return {p.name: sha(p) for p in sorted(folder.rglob("*")) if p.is_file()}
+def tree_sha(folder):  # files by content, folders by name (a new empty folder counts)
+    return {str(p.relative_to(folder)): sha(p) if p.is_file() else "dir"
+            for p in sorted(folder.rglob("*"))}  # fmt: skip
 
 
 def run(argv, capsys):
@@ -345,9 +346,8 @@ def test_two_generates_at_once_never_mix_their_shards(tmp_path):
             for seed in (1, 2)]  # fmt: skip
     procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
              for c in cmds]  # fmt: skip
-    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
-    for p in procs:
-        p.stderr.close()
+    results = [(p.returncode, p.communicate(timeout=300)[1]) for p in procs]
+    results = [(p.returncode, err) for p, (_, err) in zip(procs, results)]
     codes = sorted(rc for rc, _ in results)
     assert codes == [0, 2], results  # one wins, the other is refused (locked, or the file exists)
     loser = next(err for rc, err in results if rc == 2)
@@ -443,3 +443,35 @@ def test_arrays_in_memory_are_checked_like_files():
     actions[2, 0] = np.inf
     with pytest.raises(ValueError, match="from_arrays: row 2 .* not finite"):
         Motions.from_arrays(images, actions, np.zeros((3, 16)))
+
+
+def test_a_motions_file_edited_within_the_contract_fails_its_seal(made, tmp_path):
+    edited = tmp_path / "edited.h5"
+    shutil.copy(made["data"], edited)
+    with h5py.File(edited, "r+") as f:  # valid values, so only the seal can tell
+        pose = f["pose"][:]
+        pose[0, 0] += 0.5
+        f["pose"][:] = pose
+    with pytest.raises(DataFileError, match="edited.h5: its data or attributes do not match"):
+        read_motions(edited)
+    assert len(read_motions(edited, rows=slice(0, 2))) == 2  # a read of rows is not checked
+
+
+def test_a_lock_path_is_the_resolved_output(tmp_path, monkeypatch):
+    from ppl_ood.lock import OutputLocked, lock_path, output_lock
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "run").mkdir()
+    assert lock_path(".") == tmp_path.parent / f"{tmp_path.name}.lock"
+    assert lock_path("run/../run") == lock_path(tmp_path / "run") == tmp_path / "run.lock"
+    ro = tmp_path / "ro"
+    (ro / "ck").mkdir(parents=True)
+    ro.chmod(0o555)
+    try:
+        if os.access(ro, os.W_OK):  # root ignores the mode bits
+            pytest.skip("this user can write to read-only folders")
+        with pytest.raises(OutputLocked, match="--out: cannot create the lock file .*ck.lock"):
+            with output_lock(ro / "ck"):
+                pass
+    finally:
+        ro.chmod(0o755)

@@ -1,10 +1,11 @@
 """Killed at a random point, resumed: nothing lost, and the result equals an uninterrupted run.
 
-Each test times one uninterrupted run of a command in a subprocess, then starts it again and
-SIGKILLs its whole process group (the command and its workers) after delays drawn from a seeded
-generator over that run's length, resumes it, and compares the final files with the
+Each test makes one uninterrupted run of a command in a subprocess, then starts it again and
+SIGKILLs its whole process group (the command and its workers) at seeded random points: after
+a random number of finished steps (shards, epochs) plus a random 0-30 ms, or for ``reproduce``
+after a random share of its wall time. It resumes, and compares the final files with the
 uninterrupted run's, byte for byte (datasets, checkpoint tensors) or value for value (a run's
-metrics). A delay past the end simply lets the run finish (the resume then changes nothing).
+metrics). A kill point past the end simply lets the run finish (the resume then changes nothing).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import pytest
 from ppl_ood.cli import main
 
 KILLS = 3  # random kill points per command
+EPOCHS = 6
 RNG_SEED = 2026
 
 
@@ -37,12 +39,37 @@ def timed(cmd):
     return time.perf_counter() - t0
 
 
+def start(cmd):
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)  # fmt: skip
+
+
 def killed_after(cmd, delay):
     """Start ``cmd``, SIGKILL its process group after ``delay`` s; True if it was still running."""
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)  # fmt: skip
+    return killed_after_started(start(cmd), delay)
+
+
+def delays(total, n=KILLS, seed=RNG_SEED):
+    """``n`` kill points in (0.2, 1.0) of an uninterrupted run's wall time ``total``, seeded."""
+    return np.random.default_rng(seed).uniform(0.2, 1.0, n) * total
+
+
+def killed_when(cmd, ready, extra):
+    """Start ``cmd``; once ``ready()`` holds, wait ``extra`` s more, then SIGKILL its group.
+
+    Returns True if the kill landed (the command was still running), False if it ended first.
+    """
+    proc = start(cmd)
+    deadline = time.time() + 300
+    while not ready() and proc.poll() is None:
+        assert time.time() < deadline, "the command never reached its kill point"
+        time.sleep(0.002)
+    return killed_after_started(proc, extra)
+
+
+def killed_after_started(proc, extra):
     try:
-        proc.wait(timeout=delay)
+        proc.wait(timeout=extra)
         return False
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
@@ -50,9 +77,11 @@ def killed_after(cmd, delay):
         return True
 
 
-def delays(total, n=KILLS, seed=RNG_SEED):
-    """``n`` kill points in (0.2, 1.0) of an uninterrupted run's wall time ``total``, seeded."""
-    return np.random.default_rng(seed).uniform(0.2, 1.0, n) * total
+def points(n_steps, n=KILLS, seed=RNG_SEED):
+    """``n`` seeded kill points: after step ``k`` of ``1..n_steps-1``, plus 0-30 ms."""
+    rng = np.random.default_rng(seed)
+    return [(int(k), float(e)) for k, e in zip(rng.integers(1, n_steps, n),
+                                                rng.uniform(0, 0.03, n))]  # fmt: skip
 
 
 def cli(*args):
@@ -66,14 +95,16 @@ def test_generate_killed_anywhere_then_resumed_gives_the_same_bytes(tmp_path):
                 *extra]  # fmt: skip
 
     ref = tmp_path / "ref"
-    total = timed(cli(*gen(ref)))
+    timed(cli(*gen(ref)))
     want = sha(ref / "textures" / "train_a.h5")
     killed = 0
-    for i, delay in enumerate(delays(total)):
+    for i, (k, extra) in enumerate(points(10)):  # 10 shards: kill after shard k (+ 0-30 ms)
         out = tmp_path / f"k{i}"
-        killed += killed_after(cli(*gen(out)), delay)
+        shards = out / "textures" / "train_a.shards"
+        ready = lambda d=shards, k=k: len(list(d.glob("*.json"))) > k  # noqa: E731
+        killed += killed_when(cli(*gen(out)), ready, extra)
         assert main([str(a) for a in gen(out, "--resume")]) == 0
-        assert sha(out / "textures" / "train_a.h5") == want, f"kill at {delay:.2f} s"
+        assert sha(out / "textures" / "train_a.h5") == want, f"kill after shard {k} + {extra} s"
     assert killed >= 1  # at least one kill landed inside the run
 
 
@@ -90,20 +121,30 @@ def data(tmp_path_factory):
 @pytest.mark.parametrize("family", ["bbb", "bootstrap"])
 def test_training_killed_anywhere_then_resumed_gives_the_same_tensors(data, tmp_path, family):
     def argv(out, *extra):
-        a = ["train", "predictor", "--family", family, "--data", data, "--epochs", 4,
+        a = ["train", "predictor", "--family", family, "--data", data, "--epochs", EPOCHS,
              "--batch-size", 16, "--no-progress", "--out", out, *extra]  # fmt: skip
         return a + (["--members", 2, "--workers", 1] if family == "bootstrap" else [])
 
+    def epochs_done(out):
+        best = 0
+        for meta in out.rglob("resume/meta.json"):
+            try:
+                best = max(best, json.loads(meta.read_text())["record"]["epochs_run"])
+            except (OSError, ValueError, KeyError):  # being replaced right now
+                pass
+        return best
+
     ref = tmp_path / "ref"
-    total = timed(cli(*argv(ref)))
+    timed(cli(*argv(ref)))
     want = sha(ref / "model.safetensors")
     losses = json.loads((ref / "meta.json").read_text())["record"]["losses"]
     killed = 0
-    for i, delay in enumerate(delays(total)):
+    for i, (k, extra) in enumerate(points(EPOCHS)):  # after epoch k of a member (+ 0-30 ms)
         out = tmp_path / f"k{i}"
-        killed += killed_after(cli(*argv(out)), delay)
+        ready = lambda d=out, k=k: epochs_done(d) >= k  # noqa: E731
+        killed += killed_when(cli(*argv(out)), ready, extra)
         assert main([str(a) for a in argv(out, "--resume")]) == 0
-        assert sha(out / "model.safetensors") == want, f"kill at {delay:.2f} s"
+        assert sha(out / "model.safetensors") == want, f"kill after epoch {k} + {extra} s"
         assert json.loads((out / "meta.json").read_text())["record"]["losses"] == losses
     assert killed >= 1
 

@@ -163,12 +163,11 @@ def _generate(args: argparse.Namespace) -> int:
     check_positive(args.shard_size, "--shard-size")
     check_seed(args.seed)
     specs = resolve_specs(args.scenario, args.env, extra_dirs=extra_dirs(args))
-    if args.out.is_file():
-        raise ValueError(f"--out: {args.out} is a file; generate writes a data *folder* there")
-    check_writable(args.out)
-    jobs = [(spec, args.out / spec.scenario / f"{spec.name}.h5") for spec in specs]
     if args.overwrite and args.resume:
         raise ValueError("--overwrite and --resume: pass one (replace, or keep finished work)")
+    jobs = [(spec, args.out / spec.scenario / f"{spec.name}.h5") for spec in specs]
+    check_data_out(args.out, [out for _, out in jobs], args.overwrite, args.resume)  # before
+    check_writable(args.out)  # any folder is made; again below, under the locks
     for _, out in jobs:
         check_writable(out.parent)
     with contextlib.ExitStack() as locks:  # checked and written by one writer

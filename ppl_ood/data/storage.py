@@ -286,17 +286,26 @@ class AtomicH5:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         assert self._file is not None
+        ok = exc_type is None
         try:
-            if exc_type is None:  # seal what was written, read back from the file itself
+            if ok:  # seal what was written, read back from the file itself
                 f = self._file
                 f.attrs[CONTENT_ATTR] = content_sha256(_decode_attrs(f.attrs), f)
-            self._file.close()
+        except BaseException:  # an error or Ctrl-C while sealing: the old file stays
+            ok = False
+            raise
         finally:
-            self._file = None
-            if exc_type is None:
-                os.replace(self.tmp, self.path)
-            else:
-                self.tmp.unlink(missing_ok=True)
+            try:
+                self._file.close()
+            except BaseException:
+                ok = False
+                raise
+            finally:
+                self._file = None
+                if ok:
+                    os.replace(self.tmp, self.path)
+                else:
+                    self.tmp.unlink(missing_ok=True)
 
 
 def open_motions(path: str | Path) -> h5py.File:
