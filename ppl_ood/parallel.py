@@ -1,8 +1,14 @@
-"""Run independent tasks in worker processes, with progress and ordered results.
+"""Run independent tasks in worker processes or on a Ray cluster, with progress and ordered results.
 
-Used for dataset shards and for ensemble members: each task is a pure function of its
-arguments that writes its own output and returns a small record, so the same tasks could be
-handed to another engine (for example Ray) with identical results.
+Used for dataset shards, model training (and ensemble members), predictions, NLL and drives:
+each task is a pure function of its arguments that writes its own output and returns a small
+record, so the engine does not change the results. Two engines (``backend``):
+
+* ``local``: spawned worker processes of this machine (``workers`` of them), or this process;
+* ``ray``: tasks of a Ray cluster (:mod:`ppl_ood.ray_engine`), which needs no shared filesystem.
+
+The engine of a call is its ``backend`` argument, else the one set by :func:`set_engine` (the
+CLI's ``--backend``/``--ray-address``, an experiment's ``backend``), else ``local``.
 """
 
 from __future__ import annotations
@@ -14,6 +20,34 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
 
 from tqdm.auto import tqdm
+
+#: The engines of :func:`run_tasks`.
+BACKENDS = ("local", "ray")
+
+_ENGINE: dict[str, str | None] = {"backend": "local", "address": None}
+
+
+def check_backend(backend: object, arg: str = "--backend") -> str:
+    """Return ``backend`` if it is one of :data:`BACKENDS`, else raise naming ``arg``."""
+    if backend not in BACKENDS:
+        raise ValueError(f"{arg}: must be one of {list(BACKENDS)}, got {backend!r}")
+    return str(backend)
+
+
+def set_engine(backend: str = "local", address: str | None = None) -> None:
+    """Set the engine of later :func:`run_tasks` calls in this process (``local`` resets).
+
+    Args:
+        backend: ``local`` or ``ray``.
+        address: The Ray cluster (``HOST:PORT``, ``auto``); ``None`` starts a local Ray.
+    """
+    _ENGINE["backend"] = check_backend(backend)
+    _ENGINE["address"] = address if backend == "ray" else None
+
+
+def engine() -> tuple[str, str | None]:
+    """The engine :func:`run_tasks` uses when its call names none: ``(backend, address)``."""
+    return str(_ENGINE["backend"]), _ENGINE["address"]
 
 
 def _die_with_parent() -> None:
@@ -58,6 +92,8 @@ def run_tasks(
     threads_per_worker: int = 1,
     progress: bool = True,
     on_result: Callable[[int, Any], None] | None = None,
+    backend: str | None = None,
+    address: str | None = None,
 ) -> list[Any]:
     """Run ``fn(*task)`` for every task and return the results in task order.
 
@@ -69,7 +105,10 @@ def run_tasks(
         threads_per_worker: torch/BLAS threads in each worker process.
         progress: Show a tqdm bar.
         on_result: Called in this process as ``on_result(index, result)`` as each task
-            finishes (for example to update a manifest), in completion order.
+            finishes (for example to update a manifest), in completion order; on Ray after
+            the task's files are written here.
+        backend: ``local`` or ``ray``; ``None`` for the engine of :func:`set_engine`.
+        address: The Ray cluster with ``backend="ray"`` (else the :func:`set_engine` one).
 
     Returns:
         ``[fn(*t) for t in tasks]``, whatever order the tasks finished in.
@@ -79,9 +118,16 @@ def run_tasks(
     """
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers: must be a positive integer, got {workers!r}")
+    if backend is None:
+        backend, address = _ENGINE["backend"], address or _ENGINE["address"]
+    check_backend(backend, "backend")
     results: list[Any] = [None] * len(tasks)
     bar = tqdm(total=len(tasks), desc=desc, disable=not progress, unit="task")
     try:
+        if backend == "ray" and tasks:
+            from ppl_ood.ray_engine import run_on_ray
+
+            return run_on_ray(fn, tasks, address, bar, on_result)
         if workers == 1 or len(tasks) <= 1:
             for i, task in enumerate(tasks):
                 results[i] = fn(*task)

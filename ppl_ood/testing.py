@@ -20,6 +20,7 @@ part and what failed, and returns a small dict of what it measured.
 from __future__ import annotations
 
 import tempfile
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -241,4 +242,20 @@ def check_encoder(
     return out
 
 
-__all__ = ["TINY_NET", "LinearGaussianDecoder", "check_encoder", "check_family"]
+def sleepy_task(index: int, out: str, seconds: float, pid_dir: str) -> dict:
+    """A task for engine tests: note this process in ``pid_dir``, sleep, write ``out``.
+
+    ``pid_dir`` names a folder that the test reads while the task runs (``pid:`` + the path,
+    so that an engine does not ship it as an input); ``out`` is a normal output path.
+    """
+    import os
+    import time
+
+    note = Path(pid_dir.removeprefix("pid:")) / f"task_{index}_pid_{os.getpid()}"
+    note.write_text(str(os.getpid()))
+    time.sleep(seconds)
+    Path(out).write_text(f"task {index}\n")
+    return {"index": index, "pid": os.getpid()}
+
+
+__all__ = ["TINY_NET", "LinearGaussianDecoder", "check_encoder", "check_family", "sleepy_task"]

@@ -185,6 +185,139 @@ def train_from_files(
         )
 
 
+def train_job(
+    name: str,
+    seed: int,
+    options: dict,
+    files: list[str],
+    out: str,
+    train_config: dict,
+    val_fraction: float = 0.1,
+    resume: bool = False,
+    workers: int = 1,
+    force_resume: bool = False,
+    plugins: list[str] | None = None,
+) -> dict:
+    """``ppl-ood train`` as one task of plain arguments (for any engine): build, then train.
+
+    Args:
+        name: ``vae`` or a family name.
+        seed: As :func:`build_model`.
+        options: Constructor options, as :func:`build_model`.
+        files: Motions ``.h5`` files.
+        out: Checkpoint folder.
+        train_config: A :class:`~ppl_ood.inference.records.TrainConfig` as a dict.
+        val_fraction: As :func:`train_from_files`.
+        resume: As :func:`train_from_files`.
+        workers: As :func:`train_from_files`.
+        force_resume: As :func:`train_from_files`.
+        plugins: Modules to import first (a worker process has not imported them).
+
+    Returns:
+        The :class:`~ppl_ood.inference.records.TrainRecord` as a dict.
+    """
+    import torch
+
+    from ppl_ood.inference.svi import TrainConfig
+    from ppl_ood.registry import load_plugins
+
+    load_plugins(plugins or [], "--plugin")
+    torch.set_num_threads(1)
+    model = build_model(name, seed, options)
+    rec = train_from_files(model, files, out, TrainConfig.from_dict(train_config),
+                           val_fraction=val_fraction, resume=resume, workers=workers,
+                           force_resume=force_resume)  # fmt: skip
+    return rec.to_dict()
+
+
+def predict_job(job: dict) -> dict:
+    """``ppl-ood predict`` as one task of plain arguments (for any engine): the output document.
+
+    Args:
+        job: ``predictor``, ``vae`` (checkpoint folders; ``vae`` may be None), ``data`` (a
+            motions file), ``limit`` (the first motions, or None), ``encoder`` and ``options``,
+            ``samples``, ``ttc``, ``decode``, ``seed``, ``batch``, ``progress``, ``precision``,
+            ``record_dir`` (where an encoder that keeps a record writes it, one per batch) and
+            ``plugins``.
+
+    Returns:
+        ``{"config": ..., "motions": [per-motion rows], <encoder>: summary}``, what
+        ``ppl-ood predict`` writes (see docs/cli.md).
+    """
+    import time
+
+    import torch
+
+    from ppl_ood.data.loader import load_motions
+    from ppl_ood.inference.batched import predict_motions
+    from ppl_ood.inference.encoders import get_encoder
+    from ppl_ood.models.io import load_family, load_vae
+    from ppl_ood.registry import load_plugins
+
+    load_plugins(job.get("plugins") or [], "--plugin")
+    torch.set_num_threads(1)
+    encoder = get_encoder(job["encoder"], "--encoder", **job["options"])
+    fam = load_family(job["predictor"])
+    vae = load_vae(job["vae"]) if encoder.needs_vae else None
+    motions = load_motions([job["data"]])
+    if job["limit"] is not None:
+        motions = motions.subset(list(range(min(job["limit"], len(motions)))))
+    n = len(motions)
+    t0 = time.perf_counter()
+    record_dir = Path(job["record_dir"])
+    # An encoder that writes a record (mcmc: arviz InferenceData) writes one per batch.
+    per_batch, key = None, encoder.record_option
+    if key is not None:
+        per_batch = lambda k: {key: record_dir / f"chunk_{k:03d}"}  # noqa: E731
+    pred = predict_motions(
+        vae, fam, motions.images, motions.actions, encoder=encoder.name,
+        num_samples=job["samples"], ttc=job["ttc"], seed=job["seed"], batch=job["batch"],
+        decode=job["decode"], encoder_options=job["options"], batch_options=per_batch,
+        progress=job["progress"], precision=job["precision"],
+    )  # fmt: skip
+    rows = []
+    for i in range(n):
+        row = {
+            "index": i,
+            "ttc_mean": float(pred.ttc_mean[i]),
+            "ttc_std": float(pred.ttc_std[i]),
+            "mean_probs": pred.mean_probs[i].tolist(),
+            "collided": motions.collided[i].tolist(),
+        }
+        if pred.diagnostics:
+            row[encoder.name] = {k: float(v[i]) for k, v in pred.diagnostics.items()}
+        rows.append(row)
+    out = {
+        "config": {
+            "vae": None if vae is None else str(job["vae"]),
+            "predictor": str(job["predictor"]),
+            "family": fam.family_name,
+            "encoder": encoder.name,
+            "encoder_options": encoder.options(),
+            "samples": job["samples"],
+            "ttc": job["ttc"],
+            "decode": job["decode"],
+            "seed": job["seed"],
+            "data": str(job["data"]),
+            "limit": job["limit"],
+            "motions": n,
+            "seconds": time.perf_counter() - t0,
+        },
+        "motions": rows,
+    }
+    records = [r.to_dict() for r in pred.records if hasattr(r, "to_dict")]
+    if records and all("r_hat_max" in r for r in records):
+        out[encoder.name] = {
+            "r_hat_max": max(r["r_hat_max"] for r in records),
+            "ess_min": min(r["ess_min"] for r in records),
+            "divergences_total": sum(r["divergences_total"] for r in records),
+            "seconds_per_image": sum(r["seconds"] for r in records) / max(1, n),
+            "config": records[0]["config"],
+            "inference_data": str(record_dir),
+        }
+    return out
+
+
 #: Training settings that do not change what a run computes.
 TRAIN_IGNORED = ("progress",)
 

@@ -19,6 +19,7 @@ PACKAGES = {"ppl_ood": "ppl_ood", "ppl_ood.models": "models", "ppl_ood.inference
 #: Layers from the ground up; a module may import its own layer and the layers before it.
 LAYERS = [
     ("ground", ["ppl_ood", "ppl_ood.task", "ppl_ood.config", "ppl_ood.atomic", "ppl_ood.lock",
+                "ppl_ood.ray_engine",
                 "ppl_ood.registry", "ppl_ood.parallel", "ppl_ood.checkpoint"]),
     ("sim", ["ppl_ood.sim"]),
     ("data", ["ppl_ood.data"]),

@@ -14,6 +14,7 @@ SCRIPTS = ROOT / "scripts"
 # script name -> tiny arguments (the output folder is appended as --out where it takes one).
 TINY_ARGS: dict[str, list[str]] = {
     "bench_models.py": ["--part", "all", "--tiny"],
+    "bench_scale.py": ["--tiny"],
     "bench_sim.py": ["--tiny"],
     "check_models.py": ["--tiny"],
     "compare_vae.py": ["--tiny"],

@@ -1,6 +1,6 @@
 """Options and checks that several sub-commands share.
 
-``--scenarios-dir``, ``--plugin`` and ``--precision``.
+``--scenarios-dir``, ``--plugin``, ``--precision``, ``--backend`` and ``--ray-address``.
 """
 
 from __future__ import annotations
@@ -89,3 +89,31 @@ def positive(value: int | None, arg: str) -> None:
 
     if value is not None:
         check_positive(value, arg)
+
+
+def add_engine(p: argparse.ArgumentParser, default: str | None = "local") -> None:
+    """Add ``--backend local|ray`` and ``--ray-address ADDR`` to ``p``."""
+    from ppl_ood.parallel import BACKENDS
+
+    said = "the experiment's, local unless it says" if default is None else default
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default=default,
+        help=f"where the tasks run: local worker processes, or a Ray cluster (pip install "
+        f"'ppl-ood[ray]'); default {said}",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="ADDR",
+        help="with --backend ray: the cluster's HOST:PORT (from `ray start --head`), or auto; "
+        "default: start a local Ray",
+    )
+
+
+def engine_of(args: argparse.Namespace) -> tuple[str, str | None]:
+    """``(backend, address)`` of the command line; ``--ray-address`` needs ``--backend ray``."""
+    if args.ray_address is not None and args.backend != "ray":
+        raise ValueError("--ray-address: only with --backend ray")
+    return args.backend, args.ray_address

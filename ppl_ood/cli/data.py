@@ -21,7 +21,7 @@ import contextlib
 import sys
 from pathlib import Path
 
-from ppl_ood.cli.common import add_scenarios_dir, extra_dirs
+from ppl_ood.cli.common import add_engine, add_scenarios_dir, engine_of, extra_dirs
 
 #: The largest ``show --rows`` / ``--cols``.
 MAX_GRID = 16
@@ -81,6 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_scenarios_dir(p)
+    add_engine(p)
     p.set_defaults(handler=_generate)
 
     p = sub.add_parser(
@@ -157,6 +158,7 @@ def _generate(args: argparse.Namespace) -> int:
     from ppl_ood.cli.guard import check_data_out
     from ppl_ood.data.generate import check_positive, check_seed, check_writable, generate_many
     from ppl_ood.lock import output_lock
+    from ppl_ood.parallel import engine, set_engine
 
     check_positive(args.motions, "--motions")
     check_positive(args.workers, "--workers")
@@ -179,16 +181,21 @@ def _generate(args: argparse.Namespace) -> int:
             f"shard size {args.shard_size}, {args.workers} worker(s) -> {args.out}",
             file=sys.stderr,
         )
-        results = generate_many(
-            jobs,
-            args.motions,
-            args.seed,
-            workers=args.workers,
-            resume=args.resume,
-            shard_size=args.shard_size,
-            progress=not args.no_progress,
-            keep_shards=not args.drop_shards,
-        )
+        before = engine()
+        set_engine(*engine_of(args))  # the shards' engine (--backend)
+        try:
+            results = generate_many(
+                jobs,
+                args.motions,
+                args.seed,
+                workers=args.workers,
+                resume=args.resume,
+                shard_size=args.shard_size,
+                progress=not args.no_progress,
+                keep_shards=not args.drop_shards,
+            )
+        finally:
+            set_engine(*before)
     if args.resume:
         for res in results:
             name = f"{res['scenario']}/{res['env']}"

@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from ppl_ood.cli.common import add_precision, add_scenarios_dir
+from ppl_ood.cli.common import add_engine, add_precision, add_scenarios_dir, engine_of
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,6 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_scenarios_dir(p)
     add_precision(p, default=None)
+    add_engine(p, default=None)
     p.set_defaults(handler=_reproduce)
 
 
@@ -56,7 +57,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         args.preset,
         scenarios_dirs=args.scenarios_dir,
         plugins=getattr(args, "plugin", []),  # worker processes import them as well
-        overrides=None if args.precision is None else {"precision": args.precision},
+        overrides=_overrides(args),
     )
     t0 = time.perf_counter()
     with output_lock(args.out, "--out", "ppl-ood reproduce"):  # checked and written by one writer
@@ -67,3 +68,15 @@ def _reproduce(args: argparse.Namespace) -> int:
     print(f"ppl-ood reproduce: {cfg.name} ({cfg.preset}) in {time.perf_counter() - t0:.0f} s; "
           f"run folder {args.out}", file=sys.stderr)  # fmt: skip
     return 0
+
+
+def _overrides(args: argparse.Namespace) -> dict | None:
+    """The experiment settings the command line overrides (``--precision``, ``--backend``)."""
+    out = {}
+    if args.precision is not None:
+        out["precision"] = args.precision
+    if args.backend is not None or args.ray_address is not None:
+        backend, address = engine_of(argparse.Namespace(
+            backend=args.backend or "local", ray_address=args.ray_address))  # fmt: skip
+        out |= {"backend": backend, "ray_address": address or ""}
+    return out or None

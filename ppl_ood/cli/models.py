@@ -25,10 +25,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
-from ppl_ood.cli.common import add_precision, positive
+from ppl_ood.cli.common import add_engine, add_precision, engine_of, positive
 from ppl_ood.cli.guard import check_checkpoint_out, check_prediction_out, refuse_overlap
 from ppl_ood.data.checks import check_seed
 
@@ -88,6 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an earlier --out FILE.json")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_precision(p)
+    add_engine(p)
     p.set_defaults(handler=_predict)
 
 
@@ -111,6 +111,7 @@ def _common_train(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_precision(p)
+    add_engine(p)
 
 
 def parse_options(pairs: list[str], arg: str) -> dict:
@@ -155,7 +156,8 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
 
     from ppl_ood.inference.svi import TrainConfig
     from ppl_ood.lock import output_lock
-    from ppl_ood.workflow import build_model, train_from_files
+    from ppl_ood.parallel import run_tasks
+    from ppl_ood.workflow import build_model, train_job
 
     for opt in ("epochs", "workers", "batch_size"):
         positive(getattr(args, opt), "--" + opt.replace("_", "-"))
@@ -168,13 +170,18 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, patience=args.patience,
         seed=args.seed, precision=args.precision, progress=not args.no_progress,
     )  # fmt: skip
+    backend, address = engine_of(args)
+    job = (name, args.seed, options, [str(d) for d in args.data], str(args.out), cfg.to_dict(),
+           args.val_fraction, args.resume, args.workers, args.force_resume,
+           getattr(args, "plugin", []))  # fmt: skip
     with output_lock(args.out, "--out", "ppl-ood train"):  # checked and written by one writer
         check_checkpoint_out(args.out, "vae" if name == "vae" else "predictor", args.overwrite,
                              args.resume)  # fmt: skip
-        rec = train_from_files(
-            model, args.data, args.out, cfg, val_fraction=args.val_fraction, resume=args.resume,
-            workers=args.workers, force_resume=args.force_resume,
-        )  # fmt: skip
+        if backend == "ray":  # the whole training as one task of the cluster
+            rec = run_tasks(train_job, [job], desc="train", progress=False, backend="ray",
+                            address=address)[0]  # fmt: skip
+        else:
+            rec = train_job(*job)
     extra = {} if name == "vae" else {"family": model.family_name}
     print(json.dumps({"out": str(args.out), **extra, **_brief(rec)}))
     return 0
@@ -207,8 +214,7 @@ def _train_predictor(args: argparse.Namespace) -> int:
     return _train(args, args.family, options)
 
 
-def _brief(rec) -> dict:
-    d = rec.to_dict()
+def _brief(d: dict) -> dict:
     keep = ("epochs_run", "best_epoch", "best_val_loss", "stopped_early", "seconds")
     return {k: d.get(k) for k in keep}
 
@@ -252,69 +258,25 @@ def _predict(args: argparse.Namespace) -> int:
     refuse_overlap(args.out, "--out", inputs)
     check_prediction_out(args.out, args.overwrite)
 
-    import torch
-
     from ppl_ood.atomic import write_text_atomic
-    from ppl_ood.inference.batched import predict_motions
-    from ppl_ood.models.io import load_family, load_vae
+    from ppl_ood.parallel import run_tasks
+    from ppl_ood.workflow import predict_job
 
-    torch.set_num_threads(1)
-    fam = load_family(args.predictor)
-    vae = load_vae(args.vae) if encoder.needs_vae else None
-    motions = _load([args.data], args.limit)
-    n = len(motions)
-    t0 = time.perf_counter()
-    record_dir = args.out.with_suffix(f".{encoder.name}")
-    # An encoder that writes a record (mcmc: arviz InferenceData) writes one per batch.
-    per_batch, key = None, encoder.record_option
-    if key is not None:
-        per_batch = lambda k: {key: record_dir / f"chunk_{k:03d}"}  # noqa: E731
-    pred = predict_motions(
-        vae, fam, motions.images, motions.actions, encoder=encoder.name, num_samples=args.samples,
-        ttc=ttc.value, seed=args.seed, batch=args.batch_size, decode=decode.value,
-        encoder_options=options, batch_options=per_batch, progress=not args.no_progress,
-        precision=args.precision,
-    )  # fmt: skip
-    rows = []
-    for i in range(n):
-        row = {
-            "index": i,
-            "ttc_mean": float(pred.ttc_mean[i]),
-            "ttc_std": float(pred.ttc_std[i]),
-            "mean_probs": pred.mean_probs[i].tolist(),
-            "collided": motions.collided[i].tolist(),
-        }
-        if pred.diagnostics:
-            row[encoder.name] = {k: float(v[i]) for k, v in pred.diagnostics.items()}
-        rows.append(row)
-    out = {
-        "config": {
-            "vae": None if vae is None else str(args.vae),
-            "predictor": str(args.predictor),
-            "family": fam.family_name,
-            "encoder": encoder.name,
-            "encoder_options": encoder.options(),
-            "samples": args.samples,
-            "ttc": ttc.value,
-            "decode": decode.value,
-            "seed": args.seed,
-            "data": str(args.data),
-            "limit": args.limit,
-            "motions": n,
-            "seconds": time.perf_counter() - t0,
-        },
-        "motions": rows,
-    }
-    records = [r.to_dict() for r in pred.records if hasattr(r, "to_dict")]
-    if records and all("r_hat_max" in r for r in records):
-        out[encoder.name] = {
-            "r_hat_max": max(r["r_hat_max"] for r in records),
-            "ess_min": min(r["ess_min"] for r in records),
-            "divergences_total": sum(r["divergences_total"] for r in records),
-            "seconds_per_image": sum(r["seconds"] for r in records) / max(1, n),
-            "config": records[0]["config"],
-            "inference_data": str(record_dir),
-        }
+    backend, address = engine_of(args)
+    job = {
+        "predictor": str(args.predictor), "vae": None if args.vae is None else str(args.vae),
+        "data": str(args.data), "limit": args.limit, "encoder": encoder.name,
+        "options": options, "samples": args.samples, "ttc": ttc.value, "decode": decode.value,
+        "seed": args.seed, "batch": args.batch_size, "progress": not args.no_progress,
+        "precision": args.precision, "record_dir": str(args.out.with_suffix(f".{encoder.name}")),
+        "plugins": getattr(args, "plugin", []),
+    }  # fmt: skip
+    if backend == "ray":  # the whole prediction as one task of the cluster
+        out = run_tasks(predict_job, [(job,)], desc="predict", progress=False, backend="ray",
+                        address=address)[0]  # fmt: skip
+    else:
+        out = predict_job(job)
+    n = out["config"]["motions"]
     write_text_atomic(args.out, json.dumps(out, indent=1))
     print(f"ppl-ood predict: wrote {n} motions to {args.out}", file=sys.stderr)
     return 0

@@ -54,16 +54,22 @@ def reproduce(
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers (--workers): must be a positive integer, got {workers!r}")
     from ppl_ood.lock import output_lock
+    from ppl_ood.parallel import engine, set_engine
 
     run = Run(cfg, Path(out), workers=workers, progress=progress)
+    before = engine()
     with output_lock(run.root, "--out", "ppl-ood reproduce"):  # one writer per run folder
-        run.write_config()
-        run.data()
-        for seed in range(seeds):
-            run.train(seed)
-            run.predict(seed)
-        run.drives()
-        return write_report(run)
+        set_engine(cfg.backend, cfg.ray_address or None)
+        try:
+            run.write_config()
+            run.data()
+            for seed in range(seeds):
+                run.train(seed)
+                run.predict(seed)
+            run.drives()
+            return write_report(run)
+        finally:
+            set_engine(*before)
 
 
 __all__ = [

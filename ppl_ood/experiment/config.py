@@ -106,6 +106,10 @@ class ExperimentConfig:
         plugins: Modules imported first (user code registering its parts).
         precision: ``fp32`` (default) or ``bf16``: the arithmetic of training and prediction
             (:class:`~ppl_ood.inference.precision.Precision`; ``reproduce --precision``).
+        backend: ``local`` (default) or ``ray``: the engine of the run's tasks
+            (:mod:`ppl_ood.parallel`; ``reproduce --backend``); not part of the run's identity.
+        ray_address: The Ray cluster (``HOST:PORT``) with ``backend = "ray"``; empty starts a
+            local Ray (``reproduce --ray-address``).
         vae: The ``[vae]`` table, resolved (:data:`VAE_DEFAULTS` filled in).
         family_options: ``[families.<name>]`` tables: constructor options and ``rule``.
         encoder_options: ``[encoders.<name>]`` tables: ``families``, ``motions``, ``batch`` and
@@ -144,6 +148,8 @@ class ExperimentConfig:
     drive_steps: int = 0
     plugins: tuple[str, ...] = ()
     precision: str = "fp32"
+    backend: str = field(default="local", compare=False)
+    ray_address: str = field(default="", compare=False)
     vae: dict = field(default_factory=dict)
     family_options: dict = field(default_factory=dict)
     encoder_options: dict = field(default_factory=dict)
@@ -210,6 +216,9 @@ HEAD_KEYS = (
 )
 TABLES = ("vae", "families", "encoders")
 SETTINGS = {f.name: f for f in dataclasses.fields(ExperimentConfig)}
+
+#: Settings that do not change what a run computes: left out of its ``config.json`` match.
+RUN_IGNORED = ("source", "scenarios_dirs", "backend", "ray_address")
 SETTING_NAMES = tuple(
     n
     for n in SETTINGS

@@ -203,6 +203,7 @@ def validate_parts(cfg: ExperimentConfig, where: str) -> None:
     from ppl_ood.models.families import family_options
     from ppl_ood.models.joint import DecodeMode
     from ppl_ood.models.pixel_likelihood import PixelScale, get_likelihood
+    from ppl_ood.parallel import check_backend
     from ppl_ood.registry import ENCODERS, FAMILIES, RULES
 
     for fam in (*cfg.families, *cfg.recon_families):
@@ -244,6 +245,7 @@ def validate_parts(cfg: ExperimentConfig, where: str) -> None:
     choose(DecodeMode, cfg.vae["decode"], f"{where}: [vae] decode")
     choose(TTCMethod, cfg.ttc, f"{where}: ttc")
     precision_of(cfg.precision, f"{where}: precision")
+    check_backend(cfg.backend, f"{where}: backend")
 
 
 def validate(cfg: ExperimentConfig) -> None:

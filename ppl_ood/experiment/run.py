@@ -15,7 +15,7 @@ import numpy as np
 
 from ppl_ood.atomic import write_json_atomic
 from ppl_ood.data.storage import num_motions
-from ppl_ood.experiment.config import TRAIN_SET, ExperimentConfig
+from ppl_ood.experiment.config import RUN_IGNORED, TRAIN_SET, ExperimentConfig
 from ppl_ood.experiment.layout import NLL_ROW, Row, RunLayout
 
 
@@ -42,7 +42,7 @@ class Run(RunLayout):
 
         path = self.root / "config.json"
         mine = {
-            k: v for k, v in self.cfg.to_dict().items() if k not in ("source", "scenarios_dirs")
+            k: v for k, v in self.cfg.to_dict().items() if k not in RUN_IGNORED
         }
         if path.is_file():
             old = json.loads(path.read_text())

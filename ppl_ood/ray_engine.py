@@ -1,0 +1,387 @@
+"""The Ray engine of :func:`ppl_ood.parallel.run_tasks`: the same tasks on a Ray cluster.
+
+A task is a top-level function of its arguments that reads input files, writes its outputs and
+returns a small record (dataset shards, model training with its ensemble members, predictions,
+NLL, drives). On Ray nothing assumes a shared filesystem:
+
+* **inputs travel by reference**: every argument that names an existing file or folder (a
+  ``str`` with a path separator, or a :class:`~pathlib.Path`) is read once by the driver, put in
+  Ray's object store, and written by the worker into a private temporary folder, at the same
+  path relative to the driver's working directory (paths outside it go under ``_abs/``);
+* the worker runs the task with that folder as its working directory, so relative paths mean
+  the same thing there as on the driver (absolute ones are rewritten to their copies), and the
+  folders of the outputs exist as the task expects;
+* **outputs come back to the driver**: every file the task created or changed, and every input
+  file it deleted, is returned with the result; the driver writes them atomically at their real
+  paths (data files first, ``*.json`` records after them, ``meta.json`` last, so a checkpoint is
+  complete before it says so) and only then reports the task done, so resume works as it does
+  locally. The worker's folder is removed.
+
+Ray retries a task whose worker died (``max_retries``); a task that raised is not retried. A
+task runs with one CPU and one torch thread, as a local worker does. The same arguments give
+the same outputs, byte for byte, whatever the engine (the tasks are pure functions of them).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["ABS_DIR", "LocalCluster", "RayUnavailable", "connect", "run_on_ray"]
+
+ABS_DIR = "_abs"
+"""Where a worker puts copies of paths outside the driver's working directory."""
+
+MAX_RETRIES = 3
+
+
+class RayUnavailable(RuntimeError):
+    """Ray is not installed, or its cluster cannot be reached."""
+
+
+def connect(address: str | None) -> None:
+    """Connect this process to a Ray cluster (``None``: start a local one), once.
+
+    Raises:
+        RayUnavailable: Naming ``--ray-address`` and the fix.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise RayUnavailable(
+            "--backend ray: Ray is not installed; pip install 'ppl-ood[ray]' (or "
+            "--backend local)"
+        ) from None
+    if ray.is_initialized():
+        return
+    try:
+        ray.init(address=address, log_to_driver=False, configure_logging=False)
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        where = f"the cluster at {address}" if address else "a local Ray instance"
+        raise RayUnavailable(
+            f"--ray-address: cannot connect to {where} ({str(err).splitlines()[0]}); start it "
+            "with `ray start --head` and pass its address, e.g. --ray-address 10.0.0.1:6379"
+        ) from None
+
+
+# ----------------------------------------------------------------------------- paths
+def _looks_like_path(x: Any) -> bool:
+    return isinstance(x, Path) or (isinstance(x, str) and os.sep in x and "\n" not in x)
+
+
+def _target(path: str | Path, cwd: Path) -> tuple[str, bool]:
+    """``(relative target in the worker folder, whether the argument must be rewritten)``."""
+    a = Path(os.path.abspath(os.path.join(cwd, path)))
+    try:
+        rel = a.relative_to(cwd)
+        return str(rel), Path(path).is_absolute()
+    except ValueError:
+        return str(Path(ABS_DIR) / a.relative_to(a.anchor)), True
+
+
+def _driver_path(rel: str, cwd: Path) -> Path:
+    parts = Path(rel).parts
+    if parts and parts[0] == ABS_DIR:
+        return Path("/", *parts[1:])
+    return cwd / rel
+
+
+def _plan(args: Any, cwd: Path, cache: dict) -> tuple[list, list, dict]:
+    """Files to ship ``[(rel, ref)]``, folders to create, and argument rewrites of one task."""
+    import ray
+
+    ships, mkdirs, rewrites = [], [], {}
+
+    def ship_file(p: Path, rel: str) -> None:
+        st = p.stat()
+        key = (str(p), st.st_size, st.st_mtime_ns)
+        if key not in cache:
+            cache[key] = ray.put(p.read_bytes())
+        ships.append((rel, cache[key]))
+
+    def visit(x: Any) -> None:
+        if isinstance(x, dict):
+            for v in x.values():
+                visit(v)
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                visit(v)
+        elif _looks_like_path(x):
+            rel, rewrite = _target(x, cwd)
+            if rewrite:
+                rewrites[str(x)] = rel
+            p = cwd / x if not Path(x).is_absolute() else Path(x)
+            if p.is_file():
+                ship_file(p, rel)
+            elif p.is_dir():
+                for f in sorted(q for q in p.rglob("*") if q.is_file()):
+                    ship_file(f, str(Path(rel) / f.relative_to(p)))
+                mkdirs.append(rel)
+            else:
+                mkdirs.append(str(Path(rel).parent))
+
+    visit(args)
+    return ships, mkdirs, rewrites
+
+
+def _rewrite(x: Any, table: dict[str, str]) -> Any:
+    if isinstance(x, dict):
+        return {k: _rewrite(v, table) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_rewrite(v, table) for v in x]
+    if isinstance(x, tuple):
+        return tuple(_rewrite(v, table) for v in x)
+    if isinstance(x, (str, Path)) and str(x) in table:
+        return type(x)(table[str(x)])
+    return x
+
+
+# ----------------------------------------------------------------------------- worker
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _call(fn: Callable, args: tuple, ships: list, mkdirs: list, rewrites: dict) -> tuple:
+    """Run ``fn(*args)`` in a private folder laid out like the driver's; return its files."""
+    import ray
+
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    old = os.getcwd()
+    root = Path(tempfile.mkdtemp(prefix="ppl_ood_task_"))
+    try:
+        shipped = {}
+        refs = [ref for _, ref in ships]
+        for (rel, _), data in zip(ships, ray.get(refs) if refs else []):
+            dest = root / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_bytes(data)
+            shipped[rel] = _sha(data)
+        for rel in mkdirs:
+            (root / rel).mkdir(parents=True, exist_ok=True)
+        table = {orig: str(root / rel) for orig, rel in rewrites.items()}
+        os.chdir(root)
+        result = fn(*_rewrite(args, table))
+        os.chdir(old)
+        outputs, seen = {}, set()
+        for f in sorted(q for q in root.rglob("*") if q.is_file()):
+            rel = str(f.relative_to(root))
+            seen.add(rel)
+            data = f.read_bytes()
+            if shipped.get(rel) != _sha(data):
+                outputs[rel] = data
+        deleted = sorted(set(shipped) - seen)
+        back = {v: k for k, v in table.items()}
+        return _rewrite(result, back), outputs, deleted
+    finally:
+        os.chdir(old)
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def _write_back(outputs: dict[str, bytes], deleted: list[str], cwd: Path) -> None:
+    """Write a task's files at their driver paths, atomically, records last."""
+    from ppl_ood.atomic import atomic_path
+
+    def order(rel: str) -> tuple:
+        name = Path(rel).name
+        return (name == "meta.json", name.endswith(".json"), rel)
+
+    for rel in sorted(outputs, key=order):
+        dest = _driver_path(rel, cwd)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(dest) as tmp:
+            Path(tmp).write_bytes(outputs[rel])
+    for rel in deleted:
+        _driver_path(rel, cwd).unlink(missing_ok=True)
+
+
+# ----------------------------------------------------------------------------- driver
+def run_on_ray(
+    fn: Callable[..., Any],
+    tasks: Sequence[tuple],
+    address: str | None,
+    bar: Any,
+    on_result: Callable[[int, Any], None] | None,
+) -> list[Any]:
+    """Run ``fn(*task)`` for every task on Ray; results in task order (see the module doc)."""
+    connect(address)
+    import ray
+
+    remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_call)
+    cwd = Path.cwd()
+    cache: dict = {}
+    pending = {}
+    for i, task in enumerate(tasks):
+        ships, mkdirs, rewrites = _plan(task, cwd, cache)
+        pending[remote.remote(fn, tuple(task), ships, mkdirs, rewrites)] = i
+    results: list[Any] = [None] * len(tasks)
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            ref = done[0]
+            i = pending.pop(ref)
+            try:
+                result, outputs, deleted = ray.get(ref)
+            except ray.exceptions.RayTaskError as err:
+                raise err.as_instanceof_cause() from None
+            _write_back(outputs, deleted, cwd)
+            results[i] = result
+            if on_result is not None:
+                on_result(i, result)
+            bar.update(1)
+    except BaseException:
+        for ref in pending:  # an error or Ctrl-C: stop the rest; finished tasks are written
+            ray.cancel(ref, force=True)
+        raise
+    return results
+
+
+# ----------------------------------------------------------------------------- a local cluster
+class LocalCluster:
+    """A Ray cluster of this machine for tests and benchmarks: a head and more nodes.
+
+    Each node is a ``ray start --block`` process of its own process group, with ``num_cpus``
+    CPUs and a small object store, under one short temporary folder, with token authentication
+    and a fresh token (also set in this process's environment while the cluster runs, so that
+    :func:`connect` reaches it). :meth:`stop` stops exactly the process groups it started
+    (SIGTERM, then SIGKILL after ``grace`` seconds) and restores the environment.
+
+    Example::
+
+        with LocalCluster(nodes=2) as cluster:
+            run_tasks(fn, tasks, backend="ray", address=cluster.address)
+    """
+
+    ENV_KEYS = ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN", "RAY_USAGE_STATS_ENABLED")
+
+    def __init__(self, nodes: int = 2, num_cpus: int = 1, object_store_mb: int = 200,
+                 grace: float = 10.0) -> None:  # fmt: skip
+        self.nodes, self.num_cpus, self.grace = nodes, num_cpus, grace
+        self.object_store = str(object_store_mb * 2**20)
+        self.procs: list = []
+        self.address = ""
+        self._saved: dict[str, str | None] = {}
+        self._tmp = ""
+        self._log = None
+
+    def _start(self, extra: list[str]) -> None:
+        import subprocess
+        import sys
+
+        ray_cli = str(Path(sys.executable).with_name("ray"))
+        cmd = [ray_cli, "start", "--block", "--num-cpus", str(self.num_cpus),
+               "--object-store-memory", self.object_store, "--disable-usage-stats",
+               *extra]  # fmt: skip
+        proc = subprocess.Popen(cmd, env=os.environ.copy(), stdout=self._log,
+                                stderr=subprocess.STDOUT, start_new_session=True)  # fmt: skip
+        self.procs.append(proc)
+
+    def start(self) -> LocalCluster:
+        """Start the head, wait for it, add the other nodes, wait until all are alive."""
+        import secrets
+        import socket
+        import time
+
+        import ray
+
+        self._saved = {k: os.environ.get(k) for k in self.ENV_KEYS}
+        os.environ.update({"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16),
+                           "RAY_USAGE_STATS_ENABLED": "0"})  # fmt: skip
+        self._tmp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths are short
+        self._log = open(Path(self._tmp) / "nodes.log", "w")  # noqa: SIM115 - closed in stop()
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.address = f"127.0.0.1:{port}"
+        try:
+            self._start(["--head", "--port", str(port), "--temp-dir", self._tmp,
+                         "--include-dashboard=false"])  # fmt: skip
+            deadline = time.time() + 120
+            while True:
+                with socket.socket() as s:
+                    if s.connect_ex(("127.0.0.1", port)) == 0:
+                        break
+                if self.procs[0].poll() is not None or time.time() > deadline:
+                    raise RayUnavailable(f"the Ray head did not start; see {self._tmp}/nodes.log")
+                time.sleep(0.2)
+            for _ in range(self.nodes - 1):
+                self._start(["--address", self.address])
+            connect(self.address)
+            while len([n for n in ray.nodes() if n["Alive"]]) < self.nodes:
+                if time.time() > deadline:
+                    raise RayUnavailable(f"Ray nodes did not join; see {self._tmp}/nodes.log")
+                time.sleep(0.2)
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def add_node(self) -> None:
+        """Start one more node of ``num_cpus`` CPUs and wait until it is alive."""
+        import time
+
+        import ray
+
+        self._start(["--address", self.address])
+        self.nodes += 1
+        deadline = time.time() + 120
+        while len([n for n in ray.nodes() if n["Alive"]]) < self.nodes:
+            if time.time() > deadline:
+                raise RayUnavailable(f"the new node did not join; see {self._tmp}/nodes.log")
+            time.sleep(0.2)
+
+    def stop(self) -> None:
+        """Disconnect, stop the process groups this cluster started, restore the environment."""
+        import signal
+        import subprocess
+        import time
+
+        try:
+            import ray
+
+            ray.shutdown()
+        except ImportError:  # pragma: no cover
+            pass
+        for p in reversed(self.procs):  # the other nodes first, then the head
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        deadline = time.time() + self.grace
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                pass
+        for p in self.procs:  # whatever SIGTERM left of each group
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(timeout=30)
+        self.procs = []
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        for k, v in self._saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        self._saved = {}
+        if self._tmp:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._tmp = ""
+
+    def __enter__(self) -> LocalCluster:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
