@@ -112,11 +112,11 @@ def _weight_groups(fam: Any, w: Tensor) -> list[Tensor] | None:
     if not getattr(fam, "is_ensemble", False):
         return None
     gen = torch.Generator().manual_seed(0)
-    probe = torch.randn(w.shape[-1], dtype=w.dtype, generator=gen)
+    probe = torch.randn(w.shape[-1], dtype=w.dtype, generator=gen).to(w.device)
     keys = w @ probe  # (S,) equal rows have equal keys; distinct rows almost surely differ
     _, inverse = torch.unique(keys, return_inverse=True)
     groups = [torch.nonzero(inverse == k).squeeze(-1) for k in range(int(inverse.max()) + 1)]
-    cols = torch.randint(0, w.shape[-1], (256,), generator=gen)  # cheap spot check
+    cols = torch.randint(0, w.shape[-1], (256,), generator=gen).to(w.device)  # a spot check
     wc = w[:, cols]  # (S, 256)
     if any(not torch.equal(wc[g], wc[g[:1]].expand(len(g), -1)) for g in groups):
         return None  # a hash collision: fall back to vmap

@@ -148,7 +148,12 @@ class PredictorFamily(nn.Module):
         return fn(w, images, actions)
 
     def weight_prior(self) -> dist.TorchDistribution:
-        r"""The prior :math:`p(w) = \mathcal N(0, \operatorname{diag}\sigma^2)`, event ``(P,)``."""
+        r"""The prior :math:`p(w) = \mathcal N(0, \operatorname{diag}\sigma^2)`, event ``(P,)``.
+
+        Built again when the family moved (``.to(device)``), so the prior follows it.
+        """
+        if self._prior.std is not self.prior_std:
+            self._prior = DiagNormalPrior(self.prior_std)
         return self._prior
 
     # ----------------------------------------------------------------- pyro

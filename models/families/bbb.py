@@ -68,8 +68,11 @@ class ScaleMixtureNormal(dist.TorchDistribution):
 
     def sample(self, sample_shape=()) -> Tensor:  # noqa: D102
         shape = self._extended_shape(sample_shape)
-        wide = torch.rand(shape) < self.pi
-        return torch.randn(shape) * torch.where(wide, self.sigma1, self.sigma2)
+        like = self.sigma1
+        wide = torch.rand(shape, dtype=like.dtype, device=like.device) < self.pi
+        return torch.randn(shape, dtype=like.dtype, device=like.device) * torch.where(
+            wide, self.sigma1, self.sigma2
+        )
 
     def expand(self, batch_shape, _instance=None):  # noqa: D102
         s = torch.Size(batch_shape)

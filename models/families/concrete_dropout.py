@@ -124,12 +124,12 @@ class ConcreteDropoutFamily(PredictorFamily):
         masks = {}
         for i, (layer, width) in enumerate(zip(self.layers, self.widths)):
             relaxed = dist.RelaxedBernoulli(
-                torch.tensor(self.temperature), logits=-logit[i].expand(b, width)
+                logit.new_tensor(self.temperature), logits=-logit[i].expand(b, width)
             )
             masks[layer] = relaxed.rsample() / keep[i]  # (B, width)
         keep_per_w = torch.cat([keep.new_ones(1), keep])[self.owner]  # (P,)
         entropy = -(p * p.log() + keep * keep.log())  # (L,)
-        widths = torch.tensor(self.widths, dtype=p.dtype)
+        widths = p.new_tensor(self.widths)
         reg = (self.decay * w.pow(2) / keep_per_w).sum() - (widths * entropy).sum()
         pyro.factor("dropout_regulariser", -reg)
         logits = self.logits(w, images, actions, masks)  # (B, 16)

@@ -46,7 +46,7 @@ class DiagNormalPrior(dist.TorchDistribution):
 
     def rsample(self, sample_shape=()) -> Tensor:  # noqa: D102
         shape = self._extended_shape(sample_shape)
-        return torch.randn(shape, dtype=self.std.dtype) * self.std
+        return torch.randn(shape, dtype=self.std.dtype, device=self.std.device) * self.std
 
     @property
     def mean(self) -> Tensor:  # noqa: D102

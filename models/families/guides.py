@@ -92,4 +92,5 @@ class MeanFieldNormalGuide(nn.Module):
     def sample(self, num_samples: int) -> Tensor:
         """``(S, P)`` draws (no Pyro site)."""
         loc = self.loc.detach()
-        return loc + self.scale() * torch.randn(num_samples, loc.shape[-1], dtype=loc.dtype)
+        noise = torch.randn(num_samples, loc.shape[-1], dtype=loc.dtype, device=loc.device)
+        return loc + self.scale() * noise

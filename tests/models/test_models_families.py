@@ -131,3 +131,21 @@ def test_stochastic_families_vary_and_deterministic_does_not():
             assert spread == 0.0
         else:
             assert spread > 0.0
+
+
+@pytest.mark.parametrize(
+    "name, options",
+    [("deterministic", {}), ("bootstrap", {"num_members": 2}), ("concrete_dropout", {}),
+     ("bbb", {}), ("bbb", {"prior": "scale_mixture"})],
+)  # fmt: skip
+def test_every_tensor_follows_the_family_when_it_moves(name, options):
+    """``.to()`` moves the weight prior and every draw too (here a dtype; a device alike)."""
+    from ppl_ood.models.families import get_family
+    from ppl_ood.testing import TINY_NET
+
+    fam = get_family(name, net_config=TINY_NET, **options).to(torch.float64)
+    assert fam.weight_prior().sample().dtype == torch.float64
+    assert fam.sample_weight_draws(3).dtype == torch.float64
+    images, actions = torch.zeros(2, 3, 36, 64, dtype=torch.float64), torch.zeros(2, 16)
+    probs = fam.predict_probs(images, actions.double(), num_samples=3)
+    assert probs.dtype == torch.float64 and probs.shape[-2:] == (2, 16)
