@@ -54,8 +54,8 @@ def noop_task(index: int, out: str) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Measure, print and (``--out``) write the figures; 1 if the engines' data differ."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--shards", type=int, default=16, help="tasks of the workload")
-    parser.add_argument("--motions", type=int, default=25, help="motions per shard")
+    parser.add_argument("--shards", type=int, default=24, help="tasks of the workload")
+    parser.add_argument("--motions", type=int, default=100, help="motions per shard")
     parser.add_argument("--noops", type=int, default=40, help="empty tasks for the overhead")
     parser.add_argument("--tiny", action="store_true", help="a smoke test (4 shards of 5)")
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
