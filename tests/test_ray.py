@@ -132,3 +132,36 @@ def test_a_worker_killed_mid_task_loses_no_finished_task(cluster, tmp_path):
     index = int(victim_note.name.split("_")[1])
     assert len(list(pids.glob(f"task_{index}_pid_*"))) == 2  # retried once, on a new worker
     assert results[index]["pid"] != victim
+
+
+def test_train_and_predict_commands_on_the_cluster_match_the_local_ones(cluster, tmp_path):
+    from ppl_ood.cli import main
+    from ppl_ood.data.generate import generate_env
+    from ppl_ood.sim.scenarios import get_env
+
+    data = tmp_path / "data" / "train_a.h5"
+    generate_env(get_env("textures", "train_a"), 24, 0, data, progress=False)
+    engines = {"local": [], "ray": ["--backend", "ray", "--ray-address", cluster]}
+    for name, extra in engines.items():
+        ck = tmp_path / name / "bbb"
+        assert main(["train", "predictor", "--family", "bbb", "--data", str(data), "--epochs",
+                     "2", "--batch-size", "8", "--no-progress", "--out", str(ck), *extra]) == 0
+        assert main(["predict", "--predictor", str(ck), "--encoder", "none", "--data", str(data),
+                     "--samples", "4", "--no-progress", "--out", str(tmp_path / name / "p.json"),
+                     *extra]) == 0  # fmt: skip
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    assert (on_ray / "bbb" / "model.safetensors").read_bytes() == (
+        local / "bbb" / "model.safetensors"
+    ).read_bytes()
+    a, b = (json.loads((d / "p.json").read_text()) for d in (local, on_ray))
+    assert a["motions"] == b["motions"]  # every prediction, to the last digit
+    assert not list(on_ray.rglob("*.lock"))
+
+
+def test_a_ray_address_needs_the_ray_backend(tmp_path, capsys):
+    from ppl_ood.cli import main
+
+    code = main(["generate", "--scenario", "textures", "--env", "train_a", "--motions", "2",
+                 "--ray-address", "127.0.0.1:6379", "--out", str(tmp_path / "d")])  # fmt: skip
+    assert code == 2 and "--ray-address: only with --backend ray" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()  # refused before anything was made

@@ -160,6 +160,7 @@ def _generate(args: argparse.Namespace) -> int:
     from ppl_ood.lock import output_lock
     from ppl_ood.parallel import engine, set_engine
 
+    chosen_engine = engine_of(args)  # before anything is made
     check_positive(args.motions, "--motions")
     check_positive(args.workers, "--workers")
     check_positive(args.shard_size, "--shard-size")
@@ -182,7 +183,7 @@ def _generate(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         before = engine()
-        set_engine(*engine_of(args))  # the shards' engine (--backend)
+        set_engine(*chosen_engine)  # the shards' engine (--backend)
         try:
             results = generate_many(
                 jobs,
