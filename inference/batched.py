@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from ppl_ood.inference.device import resolve_device
 from ppl_ood.inference.predictive import posterior_predictive
 
 
@@ -65,6 +66,7 @@ def predict_motions(
     batch_options: Callable[[int], dict] | None = None,
     progress: bool = False,
     precision: str = "fp32",
+    device: str = "cpu",
 ) -> MotionPredictions:
     """Posterior-predictive time to collision for every motion, in batches.
 
@@ -85,10 +87,22 @@ def predict_motions(
         progress: Show a tqdm bar.
         precision: ``fp32`` or ``bf16`` (see
             :func:`~ppl_ood.inference.predictive.posterior_predictive`).
+        device: ``cpu``, ``cuda`` or ``auto`` (:mod:`ppl_ood.inference.device`): the models
+            and each batch go there; the results come back as CPU arrays.
 
     Returns:
         The :class:`MotionPredictions`.
+
+    Raises:
+        ValueError: On a device that is not available, or the ``mcmc`` encoder off the CPU
+            (its HMC runs on the CPU only).
     """
+    dev = resolve_device(device, "device")
+    if dev.type != "cpu" and encoder == "mcmc":
+        raise ValueError("device: the mcmc encoder runs on the CPU only; pass device cpu")
+    for model in (vae, fam):
+        if model is not None:
+            model.to(dev)
     n = images.shape[0]
     torch.manual_seed(seed)
     with torch.no_grad():
@@ -104,8 +118,8 @@ def predict_motions(
         res = posterior_predictive(
             vae,
             fam,
-            images[s : s + batch],
-            actions[s : s + batch],
+            images[s : s + batch].to(dev),
+            actions[s : s + batch].to(dev),
             encoder=encoder,
             num_samples=num_samples,
             ttc=ttc,
@@ -115,11 +129,11 @@ def predict_motions(
             encoder_options=opts,
             precision=precision,
         )
-        cols["ttc_mean"].append(res.ttc_mean.numpy())  # (b,)
-        cols["ttc_std"].append(res.ttc_std.numpy())  # (b,)
-        cols["mean_probs"].append(res.mean_probs.numpy())  # (b, 16)
+        cols["ttc_mean"].append(res.ttc_mean.cpu().numpy())  # (b,)
+        cols["ttc_std"].append(res.ttc_std.cpu().numpy())  # (b,)
+        cols["mean_probs"].append(res.mean_probs.cpu().numpy())  # (b, 16)
         for key, v in res.diagnostics.items():
-            diag.setdefault(key, []).append(np.asarray(v))
+            diag.setdefault(key, []).append(np.asarray(v.cpu() if torch.is_tensor(v) else v))
         if res.mcmc is not None:
             records.append(res.mcmc)
         config = config or res.config

@@ -24,6 +24,7 @@ import pyro
 import torch
 from torch import Tensor
 
+from ppl_ood.inference.device import resolve_device, to_device
 from ppl_ood.inference.fit import validation_seed
 from ppl_ood.inference.fit_family import family_val_fn, fit_family
 from ppl_ood.inference.records import TrainConfig, TrainRecord
@@ -76,9 +77,11 @@ def _member_task(
             train_arrays, val_arrays = data["train"], data["val"]
         cfg = TrainConfig.from_dict(cfg_dict)
         cfg.progress = False
+        device = resolve_device(cfg.device, "device")
+        train_arrays, val_arrays = to_device(device, *train_arrays), to_device(device, *val_arrays)
         member = get_family(
             member_config["family"], **member_config["options"], net_config=member_config["net"]
-        )
+        ).to(device)
         mdir = None if out_dir is None else str(member_dir(out_dir, k))
         rec = fit_family(
             member,
@@ -94,7 +97,7 @@ def _member_task(
             from ppl_ood.models.io import save_family
 
             save_family(mdir, member, rec, train_config=cfg)
-        return rec.to_dict(), member.loc.detach().numpy().copy()
+        return rec.to_dict(), member.loc.detach().cpu().numpy().copy()
     finally:
         torch.set_num_threads(threads)
 
@@ -170,6 +173,7 @@ def train_ensemble(
             _member_task, tasks, workers=workers, desc="bootstrap members", progress=cfg.progress
         )
     fam.set_members([torch.as_tensor(w) for _, w in results])
+    fam.to(val_arrays[0].device)  # the members' weights, where the data is
     members = [r for r, _ in results]
     epochs = max(m["epochs_run"] for m in members)
     record = TrainRecord(

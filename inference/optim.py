@@ -39,8 +39,12 @@ class FusedAdam(PyroOptim):
                 self._opt.add_param_group({"params": new})
             for p in new:
                 self._known.add(id(p))
-                if id(p) in self._pending:
-                    self._opt.state[p] = self._pending.pop(id(p))
+                if id(p) in self._pending:  # saved state, put where the parameter is
+                    st = self._pending.pop(id(p))
+                    # (Adam keeps its step count on the CPU unless capturable)
+                    self._opt.state[p] = {
+                        k: v if k == "step" else v.to(p.device) for k, v in st.items()
+                    }
         self._opt.step()
 
     def state_tensors(self, names: dict[int, str]) -> dict[str, Tensor]:

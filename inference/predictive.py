@@ -237,7 +237,7 @@ def posterior_predictive(
                 )
             parts.append(pred(*args)["probs"][0])  # (S, B_chunk, 16)
     probs = torch.cat(parts, dim=1).float()  # (S, B, 16); float32 even under autocast
-    gen = torch.Generator().manual_seed(seed) if seed is not None else None
+    gen = torch.Generator(device=probs.device).manual_seed(seed) if seed is not None else None
     t = time_to_collision(probs, ttc, generator=gen)  # (S, B)
     config = {
         "encoder": enc.name,

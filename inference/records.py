@@ -34,6 +34,9 @@ class TrainConfig:
         pyro_validation: Keep Pyro's distribution checks on in the hot loop (slower).
         precision: ``"fp32"`` (default) or ``"bf16"``: the arithmetic of the training steps
             (:class:`~ppl_ood.inference.precision.Precision`; validation passes stay fp32).
+        device: ``"cpu"`` (default), ``"cuda"`` (``"cuda:K"``) or ``"auto"``: where the model
+            and the data are put for training (:mod:`ppl_ood.inference.device`); not part of
+            a checkpoint's identity.
         progress: Show tqdm progress bars.
 
     Raises:
@@ -52,6 +55,7 @@ class TrainConfig:
     nll_samples: int = 16
     pyro_validation: bool = False
     precision: str = "fp32"
+    device: str = "cpu"
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -67,6 +71,10 @@ class TrainConfig:
         if p is not None and (isinstance(p, bool) or not isinstance(p, int) or p < 1):
             raise ValueError(f"patience: must be a positive integer or None, got {p!r}")
         self.precision = precision_of(self.precision).value
+        dev = self.device
+        named = isinstance(dev, str) and (dev in ("cpu", "cuda", "auto") or dev.startswith("cuda:"))
+        if not named:
+            raise ValueError(f"device: must be cpu, cuda, cuda:K or auto, got {dev!r}")
         try:
             self.seed = operator.index(self.seed)  # int or numpy integer
         except TypeError:

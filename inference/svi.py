@@ -34,6 +34,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ppl_ood.inference.device import resolve_device, to_device
 from ppl_ood.inference.ensemble import train_ensemble
 from ppl_ood.inference.fit import RESUME_DIR, epoch_seed, fit_svi, rows, validation_seed
 from ppl_ood.inference.fit_family import family_val_fn, fit_family, predictive_nll
@@ -122,6 +123,9 @@ def train_vae(
     """
     (x_train,) = _arrays(train, "train", with_labels=False)
     (x_val,) = _arrays(val, "val", with_labels=False)
+    device = resolve_device(cfg.device, "device")
+    vae.to(device)
+    x_train, x_val = to_device(device, x_train, x_val)
     if cfg.precision != "fp32":
         warnings.warn(
             f"precision={cfg.precision!r}: VAE training under bf16 autocast diverged on the "
@@ -187,8 +191,10 @@ def train_family(
         ValueError: If ``train`` or ``val`` is not Motions-like, has a wrong shape, dtype or
             range (the message names the tensor), or ``val`` is empty.
     """
-    train_arrays = _arrays(train, "train", with_labels=True)
-    val_arrays = _arrays(val, "val", with_labels=True)
+    device = resolve_device(cfg.device, "device")
+    train_arrays = to_device(device, *_arrays(train, "train", with_labels=True))
+    val_arrays = to_device(device, *_arrays(val, "val", with_labels=True))
+    fam.to(device)
     if getattr(fam, "is_ensemble", False):
         record = train_ensemble(fam, train_arrays, val_arrays, cfg, out_dir, workers, resume)
     else:

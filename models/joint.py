@@ -108,7 +108,7 @@ def _weight_groups(fam: Any, w: Tensor) -> list[Tensor] | None:
     matrix-vector products (the predictor is memory-bound under ``vmap`` with B = 1).
     """
     if not getattr(fam, "stochastic", True) and bool((w == w[:1]).all()):
-        return [torch.arange(w.shape[0])]  # one point estimate repeated
+        return [torch.arange(w.shape[0], device=w.device)]  # one point estimate repeated
     if not getattr(fam, "is_ensemble", False):
         return None
     gen = torch.Generator().manual_seed(0)

@@ -237,8 +237,8 @@ def predict_job(job: dict) -> dict:
         job: ``predictor``, ``vae`` (checkpoint folders; ``vae`` may be None), ``data`` (a
             motions file), ``limit`` (the first motions, or None), ``encoder`` and ``options``,
             ``samples``, ``ttc``, ``decode``, ``seed``, ``batch``, ``progress``, ``precision``,
-            ``record_dir`` (where an encoder that keeps a record writes it, one per batch) and
-            ``plugins``.
+            ``device``, ``record_dir`` (where an encoder that keeps a record writes it, one per
+            batch) and ``plugins``.
 
     Returns:
         ``{"config": ..., "motions": [per-motion rows], <encoder>: summary}``, what
@@ -273,7 +273,7 @@ def predict_job(job: dict) -> dict:
         vae, fam, motions.images, motions.actions, encoder=encoder.name,
         num_samples=job["samples"], ttc=job["ttc"], seed=job["seed"], batch=job["batch"],
         decode=job["decode"], encoder_options=job["options"], batch_options=per_batch,
-        progress=job["progress"], precision=job["precision"],
+        progress=job["progress"], precision=job["precision"], device=job.get("device", "cpu"),
     )  # fmt: skip
     rows = []
     for i in range(n):
@@ -319,14 +319,14 @@ def predict_job(job: dict) -> dict:
 
 
 #: Training settings that do not change what a run computes.
-TRAIN_IGNORED = ("progress",)
+TRAIN_IGNORED = ("progress", "device")
 
 
 def train_key(train_config: dict) -> dict:
     """The training settings that make a checkpoint what it is.
 
-    ``progress`` is left out; a record written before the ``precision`` option existed was
-    trained in fp32.
+    ``progress`` and ``device`` are left out; a record written before the ``precision`` option
+    existed was trained in fp32.
     """
     key = {k: v for k, v in train_config.items() if k not in TRAIN_IGNORED}
     key.setdefault("precision", "fp32")

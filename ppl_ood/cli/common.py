@@ -1,6 +1,7 @@
 """Options and checks that several sub-commands share.
 
-``--scenarios-dir``, ``--plugin``, ``--precision``, ``--backend`` and ``--ray-address``.
+``--scenarios-dir``, ``--plugin``, ``--precision``, ``--device``, ``--backend`` and
+``--ray-address``.
 """
 
 from __future__ import annotations
@@ -117,3 +118,23 @@ def engine_of(args: argparse.Namespace) -> tuple[str, str | None]:
     if args.ray_address is not None and args.backend != "ray":
         raise ValueError("--ray-address: only with --backend ray")
     return args.backend, args.ray_address
+
+
+def add_device(p: argparse.ArgumentParser, default: str | None = "cpu") -> None:
+    """Add ``--device cpu|cuda|auto`` to ``p`` (``default`` None: the experiment file's)."""
+    said = "the experiment's, cpu unless it says" if default is None else default
+    p.add_argument(
+        "--device",
+        default=default,
+        metavar="DEVICE",
+        help=f"where the networks run: cpu, cuda (cuda:K) or auto (cuda if available); "
+        f"default {said}",
+    )
+
+
+def check_device(name: str | None) -> None:
+    """Refuse a ``--device`` that is not one or not available here, before any work."""
+    from ppl_ood.inference.device import resolve_device
+
+    if name is not None:
+        resolve_device(name, "--device")

@@ -14,7 +14,14 @@ import sys
 import time
 from pathlib import Path
 
-from ppl_ood.cli.common import add_engine, add_precision, add_scenarios_dir, engine_of
+from ppl_ood.cli.common import (
+    add_device,
+    add_engine,
+    add_precision,
+    add_scenarios_dir,
+    check_device,
+    engine_of,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_scenarios_dir(p)
     add_precision(p, default=None)
+    add_device(p, default=None)
     add_engine(p, default=None)
     p.set_defaults(handler=_reproduce)
 
@@ -75,6 +83,9 @@ def _overrides(args: argparse.Namespace) -> dict | None:
     out = {}
     if args.precision is not None:
         out["precision"] = args.precision
+    if args.device is not None:
+        check_device(args.device)
+        out["device"] = args.device
     if args.backend is not None or args.ray_address is not None:
         backend, address = engine_of(argparse.Namespace(
             backend=args.backend or "local", ray_address=args.ray_address))  # fmt: skip

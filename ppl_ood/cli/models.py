@@ -27,7 +27,14 @@ import json
 import sys
 from pathlib import Path
 
-from ppl_ood.cli.common import add_engine, add_precision, engine_of, positive
+from ppl_ood.cli.common import (
+    add_device,
+    add_engine,
+    add_precision,
+    check_device,
+    engine_of,
+    positive,
+)
 from ppl_ood.cli.guard import check_checkpoint_out, check_prediction_out, refuse_overlap
 from ppl_ood.data.checks import check_seed
 
@@ -87,6 +94,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an earlier --out FILE.json")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_precision(p)
+    add_device(p)
     add_engine(p)
     p.set_defaults(handler=_predict)
 
@@ -111,6 +119,7 @@ def _common_train(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_precision(p)
+    add_device(p)
     add_engine(p)
 
 
@@ -162,13 +171,15 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
     for opt in ("epochs", "workers", "batch_size"):
         positive(getattr(args, opt), "--" + opt.replace("_", "-"))
     check_seed(args.seed, "--seed")
+    check_device(args.device)
     model = build_model(name, args.seed, options)  # an unknown name or option fails here
     _check_files(args.data)
     refuse_overlap(args.out, "--out", [("--data", d) for d in args.data])
     torch.set_num_threads(1)
     cfg = TrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, patience=args.patience,
-        seed=args.seed, precision=args.precision, progress=not args.no_progress,
+        seed=args.seed, precision=args.precision, device=args.device,
+        progress=not args.no_progress,
     )  # fmt: skip
     backend, address = engine_of(args)
     job = (name, args.seed, options, [str(d) for d in args.data], str(args.out), cfg.to_dict(),
@@ -245,6 +256,9 @@ def _predict(args: argparse.Namespace) -> int:
     for opt in ("samples", "limit", "batch_size", "mcmc_chains"):
         positive(getattr(args, opt), "--" + opt.replace("_", "-"))
     check_seed(args.seed, "--seed")
+    check_device(args.device)
+    if args.encoder == "mcmc" and args.device not in ("cpu", None):
+        raise ValueError("--device: the mcmc encoder runs on the CPU only; pass --device cpu")
     _check_files([args.data])
     for arg, path in (("--predictor", args.predictor), ("--vae", args.vae)):
         if path is not None and Path(path).is_file():
@@ -268,7 +282,8 @@ def _predict(args: argparse.Namespace) -> int:
         "data": str(args.data), "limit": args.limit, "encoder": encoder.name,
         "options": options, "samples": args.samples, "ttc": ttc.value, "decode": decode.value,
         "seed": args.seed, "batch": args.batch_size, "progress": not args.no_progress,
-        "precision": args.precision, "record_dir": str(args.out.with_suffix(f".{encoder.name}")),
+        "precision": args.precision, "device": args.device,
+        "record_dir": str(args.out.with_suffix(f".{encoder.name}")),
         "plugins": getattr(args, "plugin", []),
     }  # fmt: skip
     if backend == "ray":  # the whole prediction as one task of the cluster

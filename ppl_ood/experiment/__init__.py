@@ -53,9 +53,11 @@ def reproduce(
         raise ValueError(f"seeds (--seeds): must be a positive integer, got {seeds!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers (--workers): must be a positive integer, got {workers!r}")
+    from ppl_ood.inference.device import resolve_device
     from ppl_ood.lock import output_lock
     from ppl_ood.parallel import engine, set_engine
 
+    resolve_device(cfg.device, "device")  # a device that is not here fails before any work
     run = Run(cfg, Path(out), workers=workers, progress=progress)
     before = engine()
     with output_lock(run.root, "--out", "ppl-ood reproduce"):  # one writer per run folder

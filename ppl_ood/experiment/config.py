@@ -106,6 +106,9 @@ class ExperimentConfig:
         plugins: Modules imported first (user code registering its parts).
         precision: ``fp32`` (default) or ``bf16``: the arithmetic of training and prediction
             (:class:`~ppl_ood.inference.precision.Precision`; ``reproduce --precision``).
+        device: ``cpu`` (default), ``cuda`` or ``auto``: where training and prediction run
+            (:mod:`ppl_ood.inference.device`; ``reproduce --device``); not part of the run's
+            identity (predictions off the CPU are, through their requests).
         backend: ``local`` (default) or ``ray``: the engine of the run's tasks
             (:mod:`ppl_ood.parallel`; ``reproduce --backend``); not part of the run's identity.
         ray_address: The Ray cluster (``HOST:PORT``) with ``backend = "ray"``; empty starts a
@@ -148,6 +151,7 @@ class ExperimentConfig:
     drive_steps: int = 0
     plugins: tuple[str, ...] = ()
     precision: str = "fp32"
+    device: str = field(default="cpu", compare=False)
     backend: str = field(default="local", compare=False)
     ray_address: str = field(default="", compare=False)
     vae: dict = field(default_factory=dict)
@@ -218,7 +222,7 @@ TABLES = ("vae", "families", "encoders")
 SETTINGS = {f.name: f for f in dataclasses.fields(ExperimentConfig)}
 
 #: Settings that do not change what a run computes: left out of its ``config.json`` match.
-RUN_IGNORED = ("source", "scenarios_dirs", "backend", "ray_address")
+RUN_IGNORED = ("source", "scenarios_dirs", "device", "backend", "ray_address")
 SETTING_NAMES = tuple(
     n
     for n in SETTINGS

@@ -114,6 +114,11 @@ class Run(RunLayout):
         p = self.cfg.precision
         return {} if p == "fp32" else {"precision": p}
 
+    def _device(self, encoder: str | None = None) -> dict:
+        """``{"device": ...}`` for a task spec; empty on the CPU (and for the CPU-only mcmc)."""
+        d = self.cfg.device
+        return {} if d == "cpu" or encoder == "mcmc" else {"device": d}
+
     def _train_spec(self, seed: int, model: str, epochs: int, **extra) -> dict:
         c = self.cfg
         return {
@@ -128,6 +133,7 @@ class Run(RunLayout):
             "plugins": list(c.plugins),
             "progress": False,
             **self._precision(),
+            **self._device(),
             **extra,
         }
 
@@ -213,6 +219,7 @@ class Run(RunLayout):
             "predictor": str(self.checkpoint(seed, row.model)),
             "batch": where["batch"],
             "out": str(self.prediction(seed, eval_set, row)),
+            **self._device(row.encoder),
         }
 
     def predict(self, seed: int) -> None:

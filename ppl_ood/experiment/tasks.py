@@ -129,7 +129,8 @@ def train_task(spec: dict) -> dict:
     """Train the VAE (``spec["kind"] == "vae"``) or a predictor family; skip if already done.
 
     Spec keys: ``kind``, ``out``, ``train_files``, ``seed``, ``epochs``, ``batch_size``, ``lr``,
-    ``patience``, ``val_fraction``, ``plugins``, ``progress`` (and ``precision`` for bf16); the
+    ``patience``, ``val_fraction``, ``plugins``, ``progress`` (and ``precision`` for bf16,
+    ``device`` off the CPU); the
     VAE also ``vae_config`` (its constructor options); families also ``family``, ``options``
     (constructor options) and ``vae`` (a VAE checkpoint folder: train on its reconstructions
     of the images, else None).
@@ -151,6 +152,7 @@ def train_task(spec: dict) -> dict:
         patience=spec["patience"],
         seed=spec["seed"],
         precision=spec.get("precision", "fp32"),
+        device=spec.get("device", "cpu"),
         progress=spec.get("progress", False),
     )
     if spec["kind"] == "vae":
@@ -250,6 +252,7 @@ def predict_task(spec: dict) -> dict:
         decode=spec.get("decode", "sample"),
         encoder_options=options,
         precision=spec.get("precision", "fp32"),
+        device=spec.get("device", "cpu"),
     )
     return _finish(spec, pred.arrays() | stored, t0)
 

@@ -1,0 +1,46 @@
+"""Where the networks run: ``cpu``, ``cuda`` or ``auto`` (``--device``).
+
+Training (:class:`~ppl_ood.inference.records.TrainConfig` ``device``) moves the model and its
+data to the device before the first step; prediction moves the models and each batch, and
+brings the results back to the CPU. Checkpoints always hold CPU tensors, so a model trained on
+one device loads on any other. Every tensor of a family follows ``.to()`` (the weight prior
+included). The device is not part of a checkpoint's identity; it changes the random streams
+(CUDA has its own generator), so results on CUDA equal those on the CPU only in distribution,
+and a resumed CUDA run continues the CPU stream only.
+"""
+
+from __future__ import annotations
+
+import torch
+
+#: The values of ``--device``.
+DEVICES = ("cpu", "cuda", "auto")
+
+
+def resolve_device(name: str | torch.device = "cpu", arg: str = "--device") -> torch.device:
+    """The :class:`torch.device` of ``name``: ``cpu``, ``cuda`` (``cuda:K``) or ``auto``.
+
+    ``auto`` is CUDA when it is available, else the CPU.
+
+    Raises:
+        ValueError: Naming ``arg``, for another name or for CUDA where none is available.
+    """
+    if isinstance(name, torch.device):
+        name = str(name)
+    if not isinstance(name, str) or name.split(":")[0] not in DEVICES or (
+        ":" in name and not name.startswith("cuda:")
+    ):
+        raise ValueError(f"{arg}: must be one of {list(DEVICES)} (or cuda:K), got {name!r}")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(
+            f"{arg}: {name} is not available here (torch.cuda.is_available() is False: no GPU, "
+            f"or a CPU build of torch); pass {arg} cpu or {arg} auto"
+        )
+    return torch.device(name)
+
+
+def to_device(device: torch.device, *tensors: torch.Tensor | None) -> tuple:
+    """``tensors`` moved to ``device`` (``None`` stays ``None``)."""
+    return tuple(None if t is None else t.to(device) for t in tensors)
