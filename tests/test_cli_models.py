@@ -10,13 +10,8 @@ from ppl_ood.cli import main
 
 
 @pytest.fixture(scope="module")
-def tiny_h5(tmp_path_factory):
-    from ppl_ood.data.generate import generate_env
-    from ppl_ood.sim.scenarios import get_env
-
-    path = tmp_path_factory.mktemp("data") / "train_a.h5"
-    generate_env(get_env("textures", "train_a"), 40, 0, path, progress=False)
-    return path
+def tiny_h5(make_motions):
+    return make_motions(40)
 
 
 def run(argv, capsys):

@@ -81,13 +81,8 @@ def fuzz(target, load, same, seed):
 
 
 @pytest.fixture(scope="module")
-def motions_file(tmp_path_factory):
-    from ppl_ood.data.generate import generate_env
-    from ppl_ood.sim.scenarios import get_env
-
-    path = tmp_path_factory.mktemp("fuzz") / "train_a.h5"
-    generate_env(get_env("textures", "train_a"), 12, 0, path, progress=False)
-    return path
+def motions_file(make_motions):
+    return make_motions(12)
 
 
 def test_a_corrupt_motions_file_is_refused_never_misread(motions_file, tmp_path):

@@ -109,13 +109,8 @@ def test_generate_killed_anywhere_then_resumed_gives_the_same_bytes(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    from ppl_ood.data.generate import generate_env
-    from ppl_ood.sim.scenarios import get_env
-
-    path = tmp_path_factory.mktemp("kr") / "train_a.h5"
-    generate_env(get_env("textures", "train_a"), 64, 0, path, progress=False)
-    return path
+def data(make_motions):
+    return make_motions(64)
 
 
 @pytest.mark.parametrize("family", ["bbb", "bootstrap"])

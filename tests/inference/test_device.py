@@ -45,13 +45,8 @@ def test_cuda_where_there_is_none_is_refused_before_any_work(tmp_path, capsys):
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    from ppl_ood.data.generate import generate_env
-    from ppl_ood.sim.scenarios import get_env
-
-    path = tmp_path_factory.mktemp("dev") / "train_a.h5"
-    generate_env(get_env("textures", "train_a"), 24, 0, path, progress=False)
-    return path
+def data(make_motions):
+    return make_motions(24)
 
 
 def test_auto_and_cpu_give_the_default_results(data, tmp_path):
