@@ -44,3 +44,11 @@ def resolve_device(name: str | torch.device = "cpu", arg: str = "--device") -> t
 def to_device(device: torch.device, *tensors: torch.Tensor | None) -> tuple:
     """``tensors`` moved to ``device`` (``None`` stays ``None``)."""
     return tuple(None if t is None else t.to(device) for t in tensors)
+
+
+def rng_devices(*tensors: torch.Tensor) -> list[torch.device]:
+    """The CUDA devices of ``tensors``, for ``torch.random.fork_rng(devices=...)``.
+
+    A seeded validation pass then restores the CUDA generator too, not only the CPU one.
+    """
+    return sorted({t.device for t in tensors if t.device.type == "cuda"}, key=str)

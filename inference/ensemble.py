@@ -24,7 +24,7 @@ import pyro
 import torch
 from torch import Tensor
 
-from ppl_ood.inference.device import resolve_device, to_device
+from ppl_ood.inference.device import resolve_device, rng_devices, to_device
 from ppl_ood.inference.fit import validation_seed
 from ppl_ood.inference.fit_family import family_val_fn, fit_family
 from ppl_ood.inference.records import TrainConfig, TrainRecord
@@ -188,7 +188,7 @@ def train_ensemble(
         num_val=int(val_arrays[0].shape[0]),
         members=members,
     )
-    with torch.random.fork_rng(devices=[]), torch.no_grad():
+    with torch.random.fork_rng(devices=rng_devices(val_arrays[0])), torch.no_grad():
         pyro.set_rng_seed(validation_seed(cfg.seed))
         record.best_val_loss = family_val_fn(fam, val_arrays, cfg)()
     return record

@@ -31,6 +31,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from ppl_ood.checkpoint import META_FILE, load_checkpoint, save_checkpoint
+from ppl_ood.inference.device import rng_devices
 from ppl_ood.inference.optim import FusedAdam
 from ppl_ood.inference.precision import autocast
 from ppl_ood.inference.records import TrainConfig, TrainRecord
@@ -194,7 +195,7 @@ def fit_svi(
                 f"{desc}: the training loss became {train_loss} in epoch {epoch}; lower the "
                 "learning rate (lr) or check the data"
             )
-        with torch.random.fork_rng(devices=[]), torch.no_grad():
+        with torch.random.fork_rng(devices=rng_devices(arrays[0])), torch.no_grad():
             pyro.set_rng_seed(validation_seed(cfg.seed))
             val = float(val_fn())
         record.losses.append(train_loss)

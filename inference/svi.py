@@ -34,7 +34,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ppl_ood.inference.device import resolve_device, to_device
+from ppl_ood.inference.device import resolve_device, rng_devices, to_device
 from ppl_ood.inference.ensemble import train_ensemble
 from ppl_ood.inference.fit import RESUME_DIR, epoch_seed, fit_svi, rows, validation_seed
 from ppl_ood.inference.fit_family import family_val_fn, fit_family, predictive_nll
@@ -148,7 +148,7 @@ def train_vae(
     )
     record.num_val = int(x_val.shape[0])
     vae.eval()
-    with torch.random.fork_rng(devices=[]):
+    with torch.random.fork_rng(devices=rng_devices(x_val)):
         torch.manual_seed(validation_seed(cfg.seed))
         nll = vae.nll(x_val, num_samples=cfg.nll_samples)  # (N_val,)
     record.val_nll = float(nll.mean())

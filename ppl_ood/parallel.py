@@ -94,6 +94,7 @@ def run_tasks(
     on_result: Callable[[int, Any], None] | None = None,
     backend: str | None = None,
     address: str | None = None,
+    num_gpus: float = 0,
 ) -> list[Any]:
     """Run ``fn(*task)`` for every task and return the results in task order.
 
@@ -109,6 +110,7 @@ def run_tasks(
             the task's files are written here.
         backend: ``local`` or ``ray``; ``None`` for the engine of :func:`set_engine`.
         address: The Ray cluster with ``backend="ray"`` (else the :func:`set_engine` one).
+        num_gpus: GPUs each task asks Ray for (a task on a GPU device); ignored locally.
 
     Returns:
         ``[fn(*t) for t in tasks]``, whatever order the tasks finished in.
@@ -119,7 +121,9 @@ def run_tasks(
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers: must be a positive integer, got {workers!r}")
     if backend is None:
-        backend, address = _ENGINE["backend"], address or _ENGINE["address"]
+        backend = _ENGINE["backend"]
+    if address is None:
+        address = _ENGINE["address"]
     check_backend(backend, "backend")
     results: list[Any] = [None] * len(tasks)
     bar = tqdm(total=len(tasks), desc=desc, disable=not progress, unit="task")
@@ -127,7 +131,7 @@ def run_tasks(
         if backend == "ray" and tasks:
             from ppl_ood.ray_engine import run_on_ray
 
-            return run_on_ray(fn, tasks, address, bar, on_result)
+            return run_on_ray(fn, tasks, address, bar, on_result, num_gpus=num_gpus)
         if workers == 1 or len(tasks) <= 1:
             for i, task in enumerate(tasks):
                 results[i] = fn(*task)

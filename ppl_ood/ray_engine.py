@@ -7,7 +7,8 @@ NLL, drives). On Ray nothing assumes a shared filesystem:
 * **inputs travel by reference**: every argument that names an existing file or folder (a
   ``str`` with a path separator, or a :class:`~pathlib.Path`) is read once by the driver, put in
   Ray's object store, and written by the worker into a private temporary folder, at the same
-  path relative to the driver's working directory (paths outside it go under ``_abs/``);
+  path relative to the driver's working directory (paths outside it go under
+  ``_ppl_ood_abs/``; the working directory itself, ``/`` and their parents are never shipped);
 * the worker runs the task with that folder as its working directory, so relative paths mean
   the same thing there as on the driver (absolute ones are rewritten to their copies), and the
   folders of the outputs exist as the task expects;
@@ -15,10 +16,15 @@ NLL, drives). On Ray nothing assumes a shared filesystem:
   file it deleted, is returned with the result; the driver writes them atomically at their real
   paths (data files first, ``*.json`` records after them, ``meta.json`` last, so a checkpoint is
   complete before it says so) and only then reports the task done, so resume works as it does
-  locally. The worker's folder is removed.
+  locally. Paths of the worker's folder inside returned JSON files (a checkpoint's provenance)
+  are mapped back to the driver's paths (``meta.json`` sealed again). A task that raises still
+  returns what it wrote (an interrupted training's resume state), then the error is raised
+  here. The worker's folder is removed.
 
-Ray retries a task whose worker died (``max_retries``); a task that raised is not retried. A
-task runs with one CPU and one torch thread, as a local worker does. The same arguments give
+Ray retries a task whose worker died (``max_retries``); its partial files are lost with the
+worker (the retry starts the task over). A task that raised is not retried. A task runs with
+one CPU and one torch thread, as a local worker does, and with ``num_gpus`` GPUs when asked
+(``--device`` off the CPU), so that Ray gives it a GPU. The same arguments give
 the same outputs, byte for byte, whatever the engine (the tasks are pure functions of them).
 """
 
@@ -32,9 +38,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ABS_DIR", "LocalCluster", "RayUnavailable", "connect", "run_on_ray"]
+__all__ = ["ABS_DIR", "LocalCluster", "RayUnavailable", "connect", "ray_gpus", "run_on_ray"]
 
-ABS_DIR = "_abs"
+ABS_DIR = "_ppl_ood_abs"
 """Where a worker puts copies of paths outside the driver's working directory."""
 
 MAX_RETRIES = 3
@@ -78,8 +84,8 @@ def _target(path: str | Path, cwd: Path) -> tuple[str, bool]:
     """``(relative target in the worker folder, whether the argument must be rewritten)``."""
     a = Path(os.path.abspath(os.path.join(cwd, path)))
     try:
-        rel = a.relative_to(cwd)
-        return str(rel), Path(path).is_absolute()
+        rel = str(a.relative_to(cwd))
+        return rel, Path(path).is_absolute() or os.path.normpath(str(path)) != rel
     except ValueError:
         return str(Path(ABS_DIR) / a.relative_to(a.anchor)), True
 
@@ -112,6 +118,9 @@ def _plan(args: Any, cwd: Path, cache: dict) -> tuple[list, list, dict]:
             for v in x:
                 visit(v)
         elif _looks_like_path(x):
+            real = Path(os.path.abspath(os.path.join(cwd, x)))
+            if real == cwd or real in cwd.parents or real == Path(real.anchor):
+                return  # never ship the working directory, the root or a folder above them
             rel, rewrite = _target(x, cwd)
             if rewrite:
                 rewrites[str(x)] = rel
@@ -146,8 +155,32 @@ def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _call(fn: Callable, args: tuple, ships: list, mkdirs: list, rewrites: dict) -> tuple:
-    """Run ``fn(*args)`` in a private folder laid out like the driver's; return its files."""
+def _unmap_json(data: bytes, rel: str, root: Path, driver_cwd: str) -> bytes:
+    """A JSON output with the worker folder's paths replaced by the driver's (resealed)."""
+    text = data.decode("utf-8")
+    if str(root) not in text:
+        return data
+    text = text.replace(f"{root}/{ABS_DIR}", "").replace(str(root), driver_cwd)
+    if Path(rel).name == "meta.json":  # a checkpoint: its seal covers the paths
+        import json
+
+        from ppl_ood.checkpoint import metadata_sha256
+
+        meta = json.loads(text)
+        if "meta_sha256" in meta:
+            meta["meta_sha256"] = metadata_sha256(meta)
+            text = json.dumps(meta, indent=2, sort_keys=True)
+    return text.encode("utf-8")
+
+
+def _call(
+    fn: Callable, args: tuple, ships: list, mkdirs: list, rewrites: dict, driver_cwd: str
+) -> tuple:
+    """Run ``fn(*args)`` in a private folder laid out like the driver's; return its files.
+
+    Returns ``(result, outputs, deleted, error)``: ``error`` is the exception the task raised
+    (then ``result`` is None), returned beside the files it wrote before it.
+    """
     import ray
 
     try:
@@ -170,7 +203,11 @@ def _call(fn: Callable, args: tuple, ships: list, mkdirs: list, rewrites: dict) 
             (root / rel).mkdir(parents=True, exist_ok=True)
         table = {orig: str(root / rel) for orig, rel in rewrites.items()}
         os.chdir(root)
-        result = fn(*_rewrite(args, table))
+        result, error = None, None
+        try:
+            result = fn(*_rewrite(args, table))
+        except Exception as err:  # returned with the files written so far
+            error = err
         os.chdir(old)
         outputs, seen = {}, set()
         for f in sorted(q for q in root.rglob("*") if q.is_file()):
@@ -178,10 +215,12 @@ def _call(fn: Callable, args: tuple, ships: list, mkdirs: list, rewrites: dict) 
             seen.add(rel)
             data = f.read_bytes()
             if shipped.get(rel) != _sha(data):
-                outputs[rel] = data
+                outputs[rel] = _unmap_json(data, rel, root, driver_cwd) if rel.endswith(
+                    ".json"
+                ) else data
         deleted = sorted(set(shipped) - seen)
         back = {v: k for k, v in table.items()}
-        return _rewrite(result, back), outputs, deleted
+        return _rewrite(result, back), outputs, deleted, error
     finally:
         os.chdir(old)
         shutil.rmtree(root, ignore_errors=True)
@@ -211,18 +250,22 @@ def run_on_ray(
     address: str | None,
     bar: Any,
     on_result: Callable[[int, Any], None] | None,
+    num_gpus: float = 0,
 ) -> list[Any]:
-    """Run ``fn(*task)`` for every task on Ray; results in task order (see the module doc)."""
+    """Run ``fn(*task)`` for every task on Ray; results in task order (see the module doc).
+
+    ``num_gpus``: GPUs each task asks Ray for (else Ray hides the GPUs from it).
+    """
     connect(address)
     import ray
 
-    remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_call)
+    remote = ray.remote(num_cpus=1, num_gpus=num_gpus, max_retries=MAX_RETRIES)(_call)
     cwd = Path.cwd()
     cache: dict = {}
     pending = {}
     for i, task in enumerate(tasks):
         ships, mkdirs, rewrites = _plan(task, cwd, cache)
-        pending[remote.remote(fn, tuple(task), ships, mkdirs, rewrites)] = i
+        pending[remote.remote(fn, tuple(task), ships, mkdirs, rewrites, str(cwd))] = i
     results: list[Any] = [None] * len(tasks)
     try:
         while pending:
@@ -230,10 +273,12 @@ def run_on_ray(
             ref = done[0]
             i = pending.pop(ref)
             try:
-                result, outputs, deleted = ray.get(ref)
+                result, outputs, deleted, error = ray.get(ref)
             except ray.exceptions.RayTaskError as err:
                 raise err.as_instanceof_cause() from None
             _write_back(outputs, deleted, cwd)
+            if error is not None:  # what the task wrote before it failed is kept
+                raise error
             results[i] = result
             if on_result is not None:
                 on_result(i, result)
@@ -385,3 +430,19 @@ class LocalCluster:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def ray_gpus(device: str | None, address: str | None = None) -> float:
+    """GPUs a task on ``device`` asks Ray for: 0 on the CPU, 1 on CUDA.
+
+    For ``auto``: 1 only when the cluster has a GPU (a task asking for one on a cluster
+    without any would never be scheduled).
+    """
+    if device in (None, "cpu"):
+        return 0
+    if device == "auto":
+        connect(address)
+        import ray
+
+        return 1 if ray.cluster_resources().get("GPU", 0) > 0 else 0
+    return 1

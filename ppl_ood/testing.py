@@ -258,4 +258,17 @@ def sleepy_task(index: int, out: str, seconds: float, pid_dir: str) -> dict:
     return {"index": index, "pid": os.getpid()}
 
 
-__all__ = ["TINY_NET", "LinearGaussianDecoder", "check_encoder", "check_family", "sleepy_task"]
+def failing_task(out: str) -> None:
+    """A task for engine tests: write ``out``, then raise (what it wrote must not be lost)."""
+    Path(out).write_text("written before the error\n")
+    raise ValueError(f"failing_task: failed after writing {Path(out).name}")
+
+
+__all__ = [
+    "TINY_NET",
+    "LinearGaussianDecoder",
+    "check_encoder",
+    "check_family",
+    "failing_task",
+    "sleepy_task",
+]

@@ -156,6 +156,20 @@ def test_train_and_predict_commands_on_the_cluster_match_the_local_ones(cluster,
     a, b = (json.loads((d / "p.json").read_text()) for d in (local, on_ray))
     assert a["motions"] == b["motions"]  # every prediction, to the last digit
     assert not list(on_ray.rglob("*.lock"))
+    meta = (on_ray / "bbb" / "meta.json").read_text()  # the driver's paths, sealed again
+    assert "ppl_ood_task_" not in meta and str(data) in meta
+    from ppl_ood.models.io import load_family
+
+    load_family(on_ray / "bbb")
+
+
+def test_a_task_that_fails_on_the_cluster_keeps_what_it_wrote(cluster, tmp_path):
+    from ppl_ood.testing import failing_task
+
+    out = tmp_path / "partial" / "state.txt"
+    with pytest.raises(ValueError, match="failing_task: failed after writing state.txt"):
+        run_tasks(failing_task, [(str(out),)], backend="ray", address=cluster, progress=False)
+    assert out.read_text() == "written before the error\n"
 
 
 def test_a_ray_address_needs_the_ray_backend(tmp_path, capsys):
@@ -165,3 +179,8 @@ def test_a_ray_address_needs_the_ray_backend(tmp_path, capsys):
                  "--ray-address", "127.0.0.1:6379", "--out", str(tmp_path / "d")])  # fmt: skip
     assert code == 2 and "--ray-address: only with --backend ray" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()  # refused before anything was made
+    code = main(["reproduce", "textures", "--ray-address", "127.0.0.1:6379",
+                 "--out", str(tmp_path / "r")])  # fmt: skip
+    assert code == 2 and "--ray-address (or the file's ray_address): only with" in (
+        capsys.readouterr().err
+    )

@@ -132,9 +132,17 @@ def add_device(p: argparse.ArgumentParser, default: str | None = "cpu") -> None:
     )
 
 
-def check_device(name: str | None) -> None:
-    """Refuse a ``--device`` that is not one or not available here, before any work."""
+def check_device(name: str | None, backend: str | None = "local") -> None:
+    """Refuse a ``--device`` that is not one, or (run here) not available here, before any work.
+
+    With ``--backend ray`` only the name is checked: the GPUs are the cluster's.
+    """
     from ppl_ood.inference.device import resolve_device
 
-    if name is not None:
-        resolve_device(name, "--device")
+    if name is None:
+        return
+    if backend == "ray":
+        if name not in ("cpu", "cuda", "auto") and not name.startswith("cuda:"):
+            resolve_device(name, "--device")  # raises, naming the valid values
+        return
+    resolve_device(name, "--device")

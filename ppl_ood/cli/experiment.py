@@ -20,7 +20,6 @@ from ppl_ood.cli.common import (
     add_precision,
     add_scenarios_dir,
     check_device,
-    engine_of,
 )
 
 
@@ -67,6 +66,11 @@ def _reproduce(args: argparse.Namespace) -> int:
         plugins=getattr(args, "plugin", []),  # worker processes import them as well
         overrides=_overrides(args),
     )
+    if cfg.ray_address and cfg.backend != "ray":
+        raise ValueError(
+            "--ray-address (or the file's ray_address): only with --backend ray (or the file's "
+            'backend = "ray")'
+        )
     t0 = time.perf_counter()
     with output_lock(args.out, "--out", "ppl-ood reproduce"):  # checked and written by one writer
         check_run_out(args.out)
@@ -84,10 +88,10 @@ def _overrides(args: argparse.Namespace) -> dict | None:
     if args.precision is not None:
         out["precision"] = args.precision
     if args.device is not None:
-        check_device(args.device)
+        check_device(args.device, "ray" if args.backend == "ray" else "local")
         out["device"] = args.device
-    if args.backend is not None or args.ray_address is not None:
-        backend, address = engine_of(argparse.Namespace(
-            backend=args.backend or "local", ray_address=args.ray_address))  # fmt: skip
-        out |= {"backend": backend, "ray_address": address or ""}
+    if args.backend is not None:  # only what was given; the file's other settings stay
+        out["backend"] = args.backend
+    if args.ray_address is not None:
+        out["ray_address"] = args.ray_address
     return out or None

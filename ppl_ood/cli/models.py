@@ -166,12 +166,14 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
     from ppl_ood.inference.svi import TrainConfig
     from ppl_ood.lock import output_lock
     from ppl_ood.parallel import run_tasks
+    from ppl_ood.ray_engine import ray_gpus
     from ppl_ood.workflow import build_model, train_job
 
     for opt in ("epochs", "workers", "batch_size"):
         positive(getattr(args, opt), "--" + opt.replace("_", "-"))
     check_seed(args.seed, "--seed")
-    check_device(args.device)
+    backend, address = engine_of(args)
+    check_device(args.device, backend)
     model = build_model(name, args.seed, options)  # an unknown name or option fails here
     _check_files(args.data)
     refuse_overlap(args.out, "--out", [("--data", d) for d in args.data])
@@ -181,7 +183,6 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
         seed=args.seed, precision=args.precision, device=args.device,
         progress=not args.no_progress,
     )  # fmt: skip
-    backend, address = engine_of(args)
     job = (name, args.seed, options, [str(d) for d in args.data], str(args.out), cfg.to_dict(),
            args.val_fraction, args.resume, args.workers, args.force_resume,
            getattr(args, "plugin", []))  # fmt: skip
@@ -189,8 +190,9 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
         check_checkpoint_out(args.out, "vae" if name == "vae" else "predictor", args.overwrite,
                              args.resume)  # fmt: skip
         if backend == "ray":  # the whole training as one task of the cluster
+            gpus = ray_gpus(args.device, address)
             rec = run_tasks(train_job, [job], desc="train", progress=False, backend="ray",
-                            address=address)[0]  # fmt: skip
+                            address=address, num_gpus=gpus)[0]  # fmt: skip
         else:
             rec = train_job(*job)
     extra = {} if name == "vae" else {"family": model.family_name}
@@ -233,6 +235,7 @@ def _brief(d: dict) -> dict:
 def _predict(args: argparse.Namespace) -> int:
     from ppl_ood.config import choose
     from ppl_ood.evaluation.ttc import TTCMethod
+    from ppl_ood.inference.device import resolve_device
     from ppl_ood.inference.encoders import get_encoder
     from ppl_ood.models.joint import DecodeMode
 
@@ -256,9 +259,12 @@ def _predict(args: argparse.Namespace) -> int:
     for opt in ("samples", "limit", "batch_size", "mcmc_chains"):
         positive(getattr(args, opt), "--" + opt.replace("_", "-"))
     check_seed(args.seed, "--seed")
-    check_device(args.device)
-    if args.encoder == "mcmc" and args.device not in ("cpu", None):
-        raise ValueError("--device: the mcmc encoder runs on the CPU only; pass --device cpu")
+    backend, address = engine_of(args)
+    check_device(args.device, backend)
+    if args.encoder == "mcmc" and args.device != "cpu":
+        on_cpu = backend == "local" and resolve_device(args.device, "--device").type == "cpu"
+        if not on_cpu:
+            raise ValueError("--device: the mcmc encoder runs on the CPU only; pass --device cpu")
     _check_files([args.data])
     for arg, path in (("--predictor", args.predictor), ("--vae", args.vae)):
         if path is not None and Path(path).is_file():
@@ -274,9 +280,9 @@ def _predict(args: argparse.Namespace) -> int:
 
     from ppl_ood.atomic import write_text_atomic
     from ppl_ood.parallel import run_tasks
+    from ppl_ood.ray_engine import ray_gpus
     from ppl_ood.workflow import predict_job
 
-    backend, address = engine_of(args)
     job = {
         "predictor": str(args.predictor), "vae": None if args.vae is None else str(args.vae),
         "data": str(args.data), "limit": args.limit, "encoder": encoder.name,
@@ -288,7 +294,7 @@ def _predict(args: argparse.Namespace) -> int:
     }  # fmt: skip
     if backend == "ray":  # the whole prediction as one task of the cluster
         out = run_tasks(predict_job, [(job,)], desc="predict", progress=False, backend="ray",
-                        address=address)[0]  # fmt: skip
+                        address=address, num_gpus=ray_gpus(args.device, address))[0]  # fmt: skip
     else:
         out = predict_job(job)
     n = out["config"]["motions"]

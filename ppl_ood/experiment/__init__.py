@@ -57,7 +57,8 @@ def reproduce(
     from ppl_ood.lock import output_lock
     from ppl_ood.parallel import engine, set_engine
 
-    resolve_device(cfg.device, "device")  # a device that is not here fails before any work
+    if cfg.backend == "local":  # a device that is not here fails before any work
+        resolve_device(cfg.device, "device")
     run = Run(cfg, Path(out), workers=workers, progress=progress)
     before = engine()
     with output_lock(run.root, "--out", "ppl-ood reproduce"):  # one writer per run folder

@@ -81,10 +81,16 @@ class Run(RunLayout):
 
         threads = torch.get_num_threads()  # in-process tasks (one worker) set one thread
         t0 = time.perf_counter()
+        gpus = 0
+        if self.cfg.backend == "ray" and self.cfg.device != "cpu":  # Ray hides GPUs otherwise
+            from ppl_ood.ray_engine import ray_gpus
+
+            gpus = ray_gpus(self.cfg.device, self.cfg.ray_address or None)
         try:
             out = run_tasks(
-                run_task, tasks, workers=self.workers, desc=stage, progress=self.progress
-            )
+                run_task, tasks, workers=self.workers, desc=stage, progress=self.progress,
+                num_gpus=gpus,
+            )  # fmt: skip
         finally:
             torch.set_num_threads(threads)
         self.record_time(stage, time.perf_counter() - t0)
@@ -115,8 +121,16 @@ class Run(RunLayout):
         return {} if p == "fp32" else {"precision": p}
 
     def _device(self, encoder: str | None = None) -> dict:
-        """``{"device": ...}`` for a task spec; empty on the CPU (and for the CPU-only mcmc)."""
+        """``{"device": ...}`` for a task spec; empty on the CPU (and for the CPU-only mcmc).
+
+        Run here, ``auto`` is stored as what it means here, so that a rerun with ``cpu`` on a
+        machine without CUDA finds its predictions; on Ray the workers resolve it.
+        """
         d = self.cfg.device
+        if d == "auto" and self.cfg.backend == "local":
+            from ppl_ood.inference.device import resolve_device
+
+            d = resolve_device(d).type
         return {} if d == "cpu" or encoder == "mcmc" else {"device": d}
 
     def _train_spec(self, seed: int, model: str, epochs: int, **extra) -> dict:
