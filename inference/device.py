@@ -17,6 +17,17 @@ import torch
 DEVICES = ("cpu", "cuda", "auto")
 
 
+def check_device_name(name: object, arg: str = "--device") -> str:
+    """Return ``name`` if it names a device (``cpu``, ``cuda``, ``cuda:K``, ``auto``), else raise.
+
+    Only the name: whether the device is here is :func:`resolve_device`'s question.
+    """
+    ok = isinstance(name, str) and (name in DEVICES or name.startswith("cuda:"))
+    if not ok:
+        raise ValueError(f"{arg}: must be one of {list(DEVICES)} (or cuda:K), got {name!r}")
+    return name
+
+
 def resolve_device(name: str | torch.device = "cpu", arg: str = "--device") -> torch.device:
     """The :class:`torch.device` of ``name``: ``cpu``, ``cuda`` (``cuda:K``) or ``auto``.
 
@@ -27,10 +38,7 @@ def resolve_device(name: str | torch.device = "cpu", arg: str = "--device") -> t
     """
     if isinstance(name, torch.device):
         name = str(name)
-    if not isinstance(name, str) or name.split(":")[0] not in DEVICES or (
-        ":" in name and not name.startswith("cuda:")
-    ):
-        raise ValueError(f"{arg}: must be one of {list(DEVICES)} (or cuda:K), got {name!r}")
+    check_device_name(name, arg)
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():

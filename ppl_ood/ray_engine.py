@@ -208,7 +208,6 @@ def _call(
             result = fn(*_rewrite(args, table))
         except Exception as err:  # returned with the files written so far
             error = err
-        os.chdir(old)
         outputs, seen = {}, set()
         for f in sorted(q for q in root.rglob("*") if q.is_file()):
             rel = str(f.relative_to(root))
@@ -336,7 +335,6 @@ class LocalCluster:
         import socket
         import time
 
-        import ray
 
         self._saved = {k: os.environ.get(k) for k in self.ENV_KEYS}
         os.environ.update({"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16),
@@ -361,10 +359,7 @@ class LocalCluster:
             for _ in range(self.nodes - 1):
                 self._start(["--address", self.address])
             connect(self.address)
-            while len([n for n in ray.nodes() if n["Alive"]]) < self.nodes:
-                if time.time() > deadline:
-                    raise RayUnavailable(f"Ray nodes did not join; see {self._tmp}/nodes.log")
-                time.sleep(0.2)
+            self._wait_for_nodes()
         except BaseException:
             self.stop()
             raise
@@ -372,16 +367,20 @@ class LocalCluster:
 
     def add_node(self) -> None:
         """Start one more node of ``num_cpus`` CPUs and wait until it is alive."""
+        self._start(["--address", self.address])
+        self.nodes += 1
+        self._wait_for_nodes()
+
+    def _wait_for_nodes(self, timeout: float = 120.0) -> None:
+        """Wait until ``nodes`` nodes are alive."""
         import time
 
         import ray
 
-        self._start(["--address", self.address])
-        self.nodes += 1
-        deadline = time.time() + 120
+        deadline = time.time() + timeout
         while len([n for n in ray.nodes() if n["Alive"]]) < self.nodes:
             if time.time() > deadline:
-                raise RayUnavailable(f"the new node did not join; see {self._tmp}/nodes.log")
+                raise RayUnavailable(f"Ray nodes did not join; see {self._tmp}/nodes.log")
             time.sleep(0.2)
 
     def stop(self) -> None:

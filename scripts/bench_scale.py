@@ -63,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.tiny:
         args.shards, args.motions, args.noops = 4, 5, 4
 
+    from ppl_ood.data.generate import cpu_count
     from ppl_ood.parallel import run_tasks, set_engine
     from ppl_ood.ray_engine import LocalCluster
 
@@ -104,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         },
         "ray_overhead_s_per_task": overhead,
         "same_sha256": True,
-        "machine": {"python": platform.python_version(), "cpus": _cpus()},
+        "machine": {"python": platform.python_version(), "cpus": cpu_count()},
         "date": time.strftime("%Y-%m-%d"),
     }
     print(json.dumps(report, indent=1))
@@ -112,12 +113,6 @@ def main(argv: list[str] | None = None) -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(report, indent=1) + "\n")
     return 0
-
-
-def _cpus() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0))
 
 
 if __name__ == "__main__":

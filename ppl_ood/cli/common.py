@@ -137,12 +137,11 @@ def check_device(name: str | None, backend: str | None = "local") -> None:
 
     With ``--backend ray`` only the name is checked: the GPUs are the cluster's.
     """
-    from ppl_ood.inference.device import resolve_device
+    from ppl_ood.inference.device import check_device_name, resolve_device
 
     if name is None:
         return
     if backend == "ray":
-        if name not in ("cpu", "cuda", "auto") and not name.startswith("cuda:"):
-            resolve_device(name, "--device")  # raises, naming the valid values
-        return
-    resolve_device(name, "--device")
+        check_device_name(name, "--device")
+    else:
+        resolve_device(name, "--device")

@@ -198,7 +198,7 @@ def resolve_vae(table: dict, where: str) -> dict[str, Any]:
 def validate_parts(cfg: ExperimentConfig, where: str) -> None:
     """Every named family, encoder, rule, likelihood and option is registered and accepted."""
     from ppl_ood.evaluation.ttc import TTCMethod
-    from ppl_ood.inference.device import DEVICES
+    from ppl_ood.inference.device import check_device_name
     from ppl_ood.inference.encoders import get_encoder
     from ppl_ood.inference.precision import precision_of
     from ppl_ood.models.families import family_options
@@ -247,8 +247,7 @@ def validate_parts(cfg: ExperimentConfig, where: str) -> None:
     choose(TTCMethod, cfg.ttc, f"{where}: ttc")
     precision_of(cfg.precision, f"{where}: precision")
     check_backend(cfg.backend, f"{where}: backend")
-    if cfg.device not in DEVICES and not str(cfg.device).startswith("cuda:"):
-        raise ValueError(f"{where}: device: must be one of {list(DEVICES)}, got {cfg.device!r}")
+    check_device_name(cfg.device, f"{where}: device")
 
 
 def validate(cfg: ExperimentConfig) -> None:
