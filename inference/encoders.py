@@ -9,6 +9,9 @@ after that (decode, predictor, time to collision). The built-ins:
   given to :class:`pyro.infer.Predictive` as a guide;
 * ``mcmc``: HMC on :math:`p(z)\,p_\theta(x^* \mid z)` started at the encoder mean
   (:mod:`ppl_ood.inference.mcmc`), the paper's suggested mitigation [VI];
+* ``smc``: tempered sequential Monte Carlo on the same target from the Laplace approximation
+  at the mode found from the encoder mean (:mod:`ppl_ood.inference.smc`); it also estimates
+  :math:`\log p(x^*)`;
 * ``none``: no VAE; the predictor reads x* itself (the paper's "without VAE" rows).
 
 A new one subclasses :class:`EncoderPosterior` and implements :meth:`~EncoderPosterior.draw`
@@ -54,12 +57,16 @@ class EncoderPosterior:
         record_option: The option naming a folder where it writes its own record (``out_dir``
             for ``mcmc``: arviz InferenceData), or None. ``ppl-ood predict`` gives one folder
             per batch there.
+        cache_option: The option naming a folder where it keeps its draws for reuse
+            (``cache_dir`` for ``smc``), or None. An experiment points it into the seed's folder,
+            so that the families evaluated on the same images share one run of the sampler.
     """
 
     name: ClassVar[str] = ""
     needs_vae: ClassVar[bool] = True
     stochastic: ClassVar[bool] = True
     record_option: ClassVar[str | None] = None
+    cache_option: ClassVar[str | None] = None
 
     def __init__(self, **options: Any) -> None:
         if options:
@@ -121,21 +128,9 @@ class MCMCEncoder(EncoderPosterior):
     record_option = "out_dir"
 
     def __init__(self, **options: Any) -> None:
-        import inspect
-
         from ppl_ood.inference.mcmc import mcmc_encoder_posterior
 
-        valid = [
-            p
-            for p in inspect.signature(mcmc_encoder_posterior).parameters
-            if p not in ("vae", "decoder", "images", "num_samples")
-        ]
-        bad = sorted(set(options) - set(valid))
-        if "num_samples" in options:
-            raise ValueError("encoder 'mcmc': do not set num_samples; it is the predictive's S")
-        if bad:
-            raise ValueError(f"encoder 'mcmc': unknown option(s) {bad}; valid options are {valid}")
-        self._options = dict(options)
+        self._options = _sampler_options("mcmc", mcmc_encoder_posterior, options)
 
     def options(self) -> dict[str, Any]:
         """The options (``out_dir`` as a string)."""
@@ -153,6 +148,103 @@ class MCMCEncoder(EncoderPosterior):
             diagnostics={"r_hat": res.r_hat, "ess": res.ess, "divergences": res.divergences},
             record=res,
         )
+
+
+def _sampler_options(name: str, fn: Any, options: dict, extra: tuple[str, ...] = ()) -> dict:
+    """``options`` checked against ``fn``'s keywords (less the inputs and ``num_samples``)."""
+    import inspect
+
+    valid = [
+        p
+        for p in inspect.signature(fn).parameters
+        if p not in ("vae", "decoder", "images", "num_samples")
+    ] + list(extra)
+    if "num_samples" in options:
+        raise ValueError(f"encoder {name!r}: do not set num_samples; it is the predictive's S")
+    bad = sorted(set(options) - set(valid))
+    if bad:
+        raise ValueError(f"encoder {name!r}: unknown option(s) {bad}; valid options are {valid}")
+    return dict(options)
+
+
+@register_encoder("smc")
+class SMCEncoder(EncoderPosterior):
+    r"""Tempered SMC on :math:`p(z)\,p_\theta(x^* \mid z)` (:mod:`ppl_ood.inference.smc`).
+
+    Options are those of :func:`~ppl_ood.inference.smc.smc_encoder_posterior` except
+    ``num_samples`` (the predictive's S), plus ``cache_dir``: a folder where the draws of each
+    (VAE, images, S, seed, options) are kept as safetensors, so that every family evaluated on
+    the same images reuses one SMC run (the experiments set it). A cached file whose tensors do
+    not fit is recomputed and replaced.
+    """
+
+    record_option = "out_dir"
+    cache_option = "cache_dir"
+
+    def __init__(self, **options: Any) -> None:
+        from ppl_ood.inference.smc import smc_encoder_posterior
+
+        self._options = _sampler_options("smc", smc_encoder_posterior, options, ("cache_dir",))
+        self._vae_hash: dict[int, str] = {}
+
+    def options(self) -> dict[str, Any]:
+        """The options (paths as strings)."""
+        return {
+            k: str(v) if k in ("out_dir", "cache_dir") else v for k, v in self._options.items()
+        }
+
+    def _key(self, vae: Any, images: Tensor, num_samples: int, seed: int | None) -> str:
+        import hashlib
+        import json
+
+        h = self._vae_hash.get(id(vae))
+        if h is None:
+            dig = hashlib.sha256()
+            for name, t in sorted(vae.state_dict().items()):
+                dig.update(name.encode())
+                dig.update(t.detach().cpu().contiguous().numpy().tobytes())
+            h = self._vae_hash[id(vae)] = dig.hexdigest()
+        opts = {k: v for k, v in self.options().items() if k not in ("out_dir", "cache_dir")}
+        dig = hashlib.sha256(h.encode())
+        dig.update(images.detach().cpu().float().contiguous().numpy().tobytes())
+        dig.update(json.dumps([num_samples, seed, opts], sort_keys=True).encode())
+        return dig.hexdigest()[:32]
+
+    def draw(self, vae, images, num_samples, seed):
+        """SMC draws, (S, B, D), with log p(x*), temperatures, ESS and acceptance per image."""
+        from pathlib import Path
+
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file, save
+
+        from ppl_ood.atomic import write_bytes_atomic
+        from ppl_ood.inference.smc import smc_encoder_posterior
+
+        opts = dict(self._options)
+        cache = opts.pop("cache_dir", None)
+        path = None
+        if cache is not None and seed is not None:
+            path = Path(cache) / f"smc-{self._key(vae, images, num_samples, seed)}.safetensors"
+            if path.is_file():
+                try:
+                    t = load_file(str(path))
+                    z = t.pop("z")
+                    if tuple(z.shape[:2]) == (num_samples, images.shape[0]):
+                        dev = images.device
+                        return EncoderDraws(
+                            z=z.to(dev), diagnostics={k: v.to(dev) for k, v in t.items()}
+                        )
+                except (SafetensorError, KeyError, OSError, ValueError):
+                    pass  # unreadable or not ours: recompute and replace it
+        opts.setdefault("seed", seed)
+        res = smc_encoder_posterior(vae, images, num_samples=num_samples, **opts)
+        z = res.samples.transpose(0, 1).contiguous()  # (B, S, D) -> (S, B, D)
+        diagnostics = res.diagnostics()
+        if path is not None:
+            tensors = {"z": z.cpu(), **{k: v.detach().cpu() for k, v in diagnostics.items()}}
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_bytes_atomic(path, save(tensors))
+        return EncoderDraws(z=z, diagnostics=diagnostics, record=res)
 
 
 def get_encoder(
@@ -183,6 +275,7 @@ __all__ = [
     "EncoderPosterior",
     "MCMCEncoder",
     "NoEncoder",
+    "SMCEncoder",
     "get_encoder",
     "repeat_z",
 ]

@@ -124,7 +124,9 @@ def laplace_whitening(
     Returns:
         ``(mode (B, D), chol (B, D, D))`` with ``chol @ chol.T`` the Laplace covariance.
     """
-    noise = torch.randn((num_starts, *z0.shape), generator=generator, dtype=z0.dtype)
+    noise = torch.randn(
+        (num_starts, *z0.shape), generator=generator, dtype=z0.dtype, device=z0.device
+    )
     noise[0] = 0.0
     ends = find_mode(potential, z0 + start_scale * noise, mode_steps)  # (K, B, D)
     with torch.no_grad():
@@ -135,7 +137,7 @@ def laplace_whitening(
         evals, evecs = torch.linalg.eigh(h)
         h_abs = evecs @ torch.diag_embed(evals.abs().clamp(min=1.0)) @ evecs.transpose(-1, -2)
         step = torch.linalg.solve(h_abs, g.unsqueeze(-1)).squeeze(-1)  # (B, D)
-        t = torch.ones(z.shape[:-1], dtype=z.dtype)
+        t = torch.ones(z.shape[:-1], dtype=z.dtype, device=z.device)
         with torch.no_grad():
             for _ in range(10):
                 z_try = z - t.unsqueeze(-1) * step

@@ -168,8 +168,11 @@ def motion_intervals(
     return np.quantile(v, a, axis=0).tolist(), np.quantile(v, 1 - a, axis=0).tolist()
 
 
-def _table_of(run, loaded, betas, rules, names, seeds, with_scores=True) -> dict:
-    """Curves, the Table-I table and scores of one evaluated set (``loaded``: seed -> rows)."""
+def _table_of(run, loaded, betas, rules, names, seeds, with_scores=True, order=None) -> dict:
+    """Curves, the Table-I table and scores of one evaluated set (``loaded``: seed -> rows).
+
+    ``order``: the row keys of the table, in order (default the run's rows, NLL, Det + NLL).
+    """
     curves: dict[str, list[Curve]] = {}
     scores: dict[str, list[dict]] = {}
     problems: list[str] = []
@@ -185,7 +188,9 @@ def _table_of(run, loaded, betas, rules, names, seeds, with_scores=True) -> dict
                 curves.setdefault(row, []).append(cv)
             if row in rows and with_scores:
                 scores.setdefault(row, []).append(_scores(row, rows[row]))
-    order = [r for r in [*(w.key for w in run.rows()), NLL_ROW, DET_NLL] if r in curves]
+    if order is None:
+        order = [*(w.key for w in run.rows()), NLL_ROW, DET_NLL]
+    order = [r for r in order if r in curves]
     usable = {r: curves[r] for r in order if covers(curves[r])}
     labels = {r: display_name(r, names) for r in usable}
     table = averted_table({labels[r]: usable[r] for r in usable}) if usable else None
@@ -262,21 +267,9 @@ def evaluate_run(run: Run) -> dict:
         loaded = {s: _load_all(run, s, eval_set) for s in seeds}
         sets[eval_set] = _table_of(run, loaded, betas, rules, names, seeds)
         unfamiliar = unfamiliar_objects(run, eval_set)
-        causes = {s: _by_cause(loaded[s], unfamiliar) for s in seeds}
-        if unfamiliar and all(v is not None for v in causes.values()):
-            first = next(iter(loaded[seeds[0]].values()))
-            crashed = first["collided"][:, CRASH_STEP_2S].astype(bool)
-            n_unf = int((crashed & np.isin(first["hit_index"], unfamiliar)).sum())
-            sets[eval_set]["by_cause"] = {
-                cause: {
-                    **_table_of(
-                        run, {s: causes[s][cause] for s in seeds}, betas, rules, names, seeds,
-                        with_scores=False,
-                    ),  # fmt: skip
-                    "crashes_2s": n_unf if cause == "unfamiliar" else int(crashed.sum()) - n_unf,
-                }
-                for cause in CAUSES
-            }
+        by_cause = _cause_tables(run, loaded, betas, rules, names, seeds, unfamiliar)
+        if by_cause is not None:
+            sets[eval_set]["by_cause"] = by_cause
             sets[eval_set]["unfamiliar_objects"] = unfamiliar
         elif unfamiliar:
             sets[eval_set]["problems"].append(
@@ -286,7 +279,85 @@ def evaluate_run(run: Run) -> dict:
         sub = _subsets(run, seeds, eval_set)
         if sub:
             sets[eval_set]["subsets"] = sub
+        tables = _subset_tables(run, seeds, eval_set, loaded, betas, rules, names, unfamiliar)
+        if tables:
+            sets[eval_set]["subset_tables"] = tables
     return sets
+
+
+def _cause_tables(run, loaded, betas, rules, names, seeds, unfamiliar, order=None) -> dict | None:
+    """Per cause (:data:`CAUSES`), the tables of ``loaded`` restricted to its crashes (None
+    without unfamiliar objects or crash attribution)."""
+    if not unfamiliar:
+        return None
+    causes = {s: _by_cause(loaded[s], unfamiliar) for s in seeds}
+    if not all(v is not None for v in causes.values()):
+        return None
+    first = next(iter(loaded[seeds[0]].values()))
+    crashed = first["collided"][:, CRASH_STEP_2S].astype(bool)
+    n_unf = int((crashed & np.isin(first["hit_index"], unfamiliar)).sum())
+    return {
+        cause: {
+            **_table_of(
+                run, {s: causes[s][cause] for s in seeds}, betas, rules, names, seeds,
+                with_scores=False, order=order,
+            ),  # fmt: skip
+            "crashes_2s": n_unf if cause == "unfamiliar" else int(crashed.sum()) - n_unf,
+        }
+        for cause in CAUSES
+    }
+
+
+#: Fewest motions for which a subset encoder's rows get their own table (below: one line each).
+MIN_SUBSET_TABLE = 100
+
+
+def _restrict(r: dict, keep: np.ndarray) -> dict:
+    m = len(keep)
+    return {k: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == (m,) else v)
+            for k, v in r.items()}  # fmt: skip
+
+
+def _subset_tables(run, seeds, eval_set, loaded, betas, rules, names, unfamiliar) -> list[dict]:
+    """Tables of the encoders evaluated on the first ``motions`` motions (>= MIN_SUBSET_TABLE).
+
+    Per such ``motions`` value: every family's rows without VAE, with the amortized VAE and
+    with each subset encoder, NLL and Det + NLL, all restricted to the same motions (curves,
+    the Table-I table, scores; by cause where the set has unfamiliar objects).
+    """
+    from ppl_ood.experiment.tasks import read_result
+
+    by_n: dict[int, list[Row]] = {}
+    for row in run.subset_rows():
+        n = run.cfg.encoder_setting(row.encoder)["motions"]
+        if n >= MIN_SUBSET_TABLE:
+            by_n.setdefault(n, []).append(row)
+    out = []
+    for n, rows in sorted(by_n.items()):
+        sub_loaded = {}
+        for s in seeds:
+            found = {r.key: run.prediction(s, eval_set, r) for r in rows}
+            found = {k: read_result(p) for k, p in found.items() if p.is_file()}
+            if not found:
+                continue
+            index = next(iter(found.values()))["index"]
+            sub_loaded[s] = {
+                k: _restrict(r, np.isin(r["index"], index)) for k, r in loaded[s].items()
+            } | found
+        if set(sub_loaded) != set(seeds):
+            continue
+        order = []
+        for fam in run.cfg.families:
+            order += [Row(fam).key, Row(fam, "amortized").key]
+            order += [r.key for r in rows if r.family == fam]
+        order += [NLL_ROW, DET_NLL]
+        table = _table_of(run, sub_loaded, betas, rules, names, seeds, order=order)
+        table |= {"motions": n, "encoders": sorted({r.encoder for r in rows})}
+        by_cause = _cause_tables(run, sub_loaded, betas, rules, names, seeds, unfamiliar, order)
+        if by_cause is not None:
+            table["by_cause"] = by_cause
+        out.append(table)
+    return out
 
 
 def covers(cs: list[Curve]) -> bool:
@@ -295,13 +366,11 @@ def covers(cs: list[Curve]) -> bool:
     return all(cv.autonomy[0] <= lo and cv.autonomy[-1] >= hi for cv in cs)
 
 
-def _subset_record(m: dict, a: dict) -> dict:
-    """Scores of a subset row beside the amortized row restricted to the same motions."""
+def _subset_record(m: dict, a: dict, nll: dict | None = None) -> dict:
+    """Scores of a subset row beside the amortized row restricted to the same motions (and,
+    for an encoder that estimates log p(x*), its NLL beside the IWAE one of ``nll``)."""
     keep = np.isin(a["index"], m["index"])
-    a = {
-        k: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == keep.shape else v)
-        for k, v in a.items()
-    }
+    a = _restrict(a, keep)
     a["seconds"] = a["seconds"] * keep.mean()
     out = {
         "motions": int(len(m["index"])),
@@ -316,6 +385,14 @@ def _subset_record(m: dict, a: dict) -> dict:
         out["ess_min"] = float(np.min(m["ess"]))
     if "divergences" in m:
         out["divergences"] = int(np.sum(m["divergences"]))
+    for key in ("num_temperatures", "accept_rate", "ess_min", "unique"):  # smc
+        if key in m:
+            out[f"{key}_median"] = float(np.median(m[key]))
+    if "log_evidence" in m:
+        out["nll_median"] = float(np.median(-m["log_evidence"]))  # nats per image
+        if nll is not None:
+            keep = np.isin(nll["index"], m["index"])
+            out["iwae_nll_median"] = float(np.median(nll["nll"][keep]))
     return out
 
 
@@ -329,6 +406,8 @@ def _subsets(run: Run, seeds: list[int], eval_set: str) -> dict | None:
         for s in seeds:
             path, amort = run.prediction(s, eval_set, row), run.prediction(s, eval_set, amortized)
             if path.is_file() and amort.is_file():
-                rec = _subset_record(read_result(path), read_result(amort))
+                nll_path = run.prediction(s, eval_set, NLL_ROW)
+                nll = read_result(nll_path) if nll_path.is_file() else None
+                rec = _subset_record(read_result(path), read_result(amort), nll)
                 out.setdefault(row.key, {"label": row.label})[f"seed_{s}"] = rec
     return out or None

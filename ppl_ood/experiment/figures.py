@@ -91,7 +91,20 @@ def _latents(run: Run, vae):
             latents[name] = (
                 mu[:, None] + sd[:, None] * torch.randn(len(mu), c.latent_samples, mu.shape[1])
             ).numpy()
-    return latent_map_figure(latents, title=f"{c.name}: t-SNE of sampled latents")
+    title = f"{c.name}: t-SNE of sampled latents"
+    if "smc" in c.encoders and c.encoder_setting("smc")["families"]:
+        # The same unfamiliar images, their z drawn by SMC from p(z | x*) instead of from q.
+        from ppl_ood.inference.smc import smc_encoder_posterior
+
+        opts = c.encoder_kwargs("smc")
+        opts.setdefault("num_particles", max(32, c.latent_samples))
+        for e in c.test_envs:
+            f, idx = run.eval_indices(e, 0)
+            x = images_from_uint8(read_images(f, idx[: c.latent_images]))
+            res = smc_encoder_posterior(vae, x, num_samples=c.latent_samples, seed=0, **opts)
+            latents[f"OOD: {e} (SMC)"] = res.samples.numpy()
+        title += " (q draws, and SMC draws of p(z | x*) for the same test images)"
+    return latent_map_figure(latents, title=title)
 
 
 def _drives(run: Run):

@@ -96,6 +96,8 @@ def _markdown(run: Run, sets: dict, wall: dict) -> str:
             )
         lines.append("")
         lines += [f"Note: {p}" for p in d.get("problems", [])]
+        for st in d.get("subset_tables") or []:
+            lines += _subset_table_markdown(eval_set, st)
         for sub in (d.get("subsets") or {}).values():
             for s, m in sub.items():
                 if s == "label":
@@ -103,6 +105,21 @@ def _markdown(run: Run, sets: dict, wall: dict) -> str:
                 lines.append(_subset_line(sub["label"], s, m))
     lines.append("Wall time per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in wall.items()))
     return "\n".join(lines) + "\n"
+
+
+def _subset_table_markdown(eval_set: str, st: dict) -> list[str]:
+    """The table of the encoders evaluated on the first ``motions`` motions of a set."""
+    encs = ", ".join(e.upper() for e in st["encoders"])
+    lines = [f"### {eval_set}: the first {st['motions']} motions, with {encs}\n"]
+    if st["table"] is not None:
+        lines.append(table_markdown(st["table"]))
+    for cause, bc in (st.get("by_cause") or {}).items():
+        what = "unfamiliar-object crashes" if cause == "unfamiliar" else "all other crashes"
+        lines.append(f"#### the same motions, {what}: {bc['crashes_2s']} within 2 s\n")
+        if bc["table"] is not None:
+            lines.append(table_markdown(bc["table"]))
+    lines += [f"Note: {p}" for p in st.get("problems", [])]
+    return [*lines, ""]
 
 
 def _subset_line(label: str, seed: str, m: dict) -> str:
@@ -115,6 +132,16 @@ def _subset_line(label: str, seed: str, m: dict) -> str:
     )
     if "r_hat_median" in m:
         text += f"R-hat median {m['r_hat_median']:.2f} (max {m['r_hat_max']:.2f}), "
+    if "num_temperatures_median" in m:
+        text += (
+            f"temperatures median {m['num_temperatures_median']:.0f}, acceptance "
+            f"{m['accept_rate_median']:.2f}, smallest ESS {m['ess_min_median']:.2f} N, "
+        )
+    if "nll_median" in m:
+        text += f"NLL of x* median {m['nll_median']:.0f} nats"
+        if "iwae_nll_median" in m:
+            text += f" (IWAE {m['iwae_nll_median']:.0f})"
+        text += ", "
     if "divergences" in m:
         text += f"{m['divergences']} divergences, "
     return text + f"{m['seconds_per_image']:.1f} s per image.\n"

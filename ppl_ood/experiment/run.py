@@ -19,6 +19,10 @@ from ppl_ood.experiment.config import RUN_IGNORED, TRAIN_SET, ExperimentConfig
 from ppl_ood.experiment.layout import NLL_ROW, Row, RunLayout
 
 
+#: Settings a finished run may change (``reproduce`` then computes only the new predictions).
+EXTENSIBLE = ("encoders", "encoder_options")
+
+
 class Run(RunLayout):
     """The stages of one run folder (its paths: :class:`~ppl_ood.experiment.layout.RunLayout`).
 
@@ -48,12 +52,14 @@ class Run(RunLayout):
             old = json.loads(path.read_text())
             theirs = old.get("experiment", {})
             diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-            if diff:
+            if set(diff) - set(EXTENSIBLE):
                 raise ValueError(
                     f"out: {self.root} holds a run of other settings (differing: {diff}); pass "
                     "another --out, or remove that folder to start again"
                 )
-            done = old.get("seeds", [])
+            # Other encoders only add or drop prediction files (each checked against its
+            # request), so the run is extended: its seeds are predicted again, finished files kept.
+            done = [] if diff else old.get("seeds", [])
         else:
             done = []
         write_json_atomic(
@@ -220,6 +226,17 @@ class Run(RunLayout):
         """Every row by its key (file stem)."""
         return {r.key: r for r in [*self.rows(), *self.subset_rows()]}
 
+    def encoder_options(self, seed: int, encoder: str) -> dict:
+        """The encoder's options; an encoder that caches its draws caches them in the seed's
+        ``encoder_cache/<name>`` folder (unless its table names a folder)."""
+        from ppl_ood.registry import ENCODERS
+
+        options = self.cfg.encoder_kwargs(encoder)
+        key = ENCODERS.get(encoder, "encoders").cache_option
+        if key is not None and key not in options:
+            options[key] = str(self.root / f"seed_{seed}" / "encoder_cache" / encoder)
+        return options
+
     def _predict_spec(self, seed: int, row: Row, base: dict, idx: list[int], eval_set: str):
         c = self.cfg
         where = c.encoder_setting(row.encoder)
@@ -228,7 +245,7 @@ class Run(RunLayout):
             **base,
             "indices": idx[:n] if n else idx,
             "encoder": row.encoder,
-            "encoder_options": c.encoder_kwargs(row.encoder),
+            "encoder_options": self.encoder_options(seed, row.encoder),
             "vae": None if row.encoder == "none" else str(self.checkpoint(seed, "vae")),
             "predictor": str(self.checkpoint(seed, row.model)),
             "batch": where["batch"],
@@ -238,15 +255,21 @@ class Run(RunLayout):
 
     def predict(self, seed: int) -> None:
         """Predict every row on every evaluated set, the NLL of x*, and the subset rows."""
+        from ppl_ood.registry import ENCODERS
+
         c = self.cfg
         vae = str(self.checkpoint(seed, "vae"))
-        tasks = []
-        for eval_set in c.eval_sets:
+        tasks, cached = [], []
+        for k, eval_set in enumerate(c.eval_sets):
             files, idx = self.eval_indices(eval_set, seed)
             base = {"files": files, "samples": c.samples, "ttc": c.ttc, "seed": seed}
             base |= {"decode": c.vae["decode"], "plugins": list(c.plugins), **self._precision()}
             for row in [*self.subset_rows(), *self.rows()]:
-                tasks.append(("predict", self._predict_spec(seed, row, base, idx, eval_set)))
+                task = ("predict", self._predict_spec(seed, row, base, idx, eval_set))
+                if ENCODERS.get(row.encoder, "encoders").cache_option is not None:
+                    cached.append((c.families.index(row.family), k, task))
+                else:
+                    tasks.append(task)
             nll = {
                 "files": files,
                 "indices": idx,
@@ -257,6 +280,9 @@ class Run(RunLayout):
                 "out": str(self.prediction(seed, eval_set, NLL_ROW)),
             }
             tasks.append(("nll", nll))
+        # Rows of a caching encoder first, family by family: the first family's tasks fill the
+        # cache set by set (in parallel), the other families' tasks then read it.
+        tasks = [t for *_, t in sorted(cached, key=lambda x: x[:2])] + tasks
         self._run(f"predict (seed {seed})", tasks)
         self.mark_done(seed)
 

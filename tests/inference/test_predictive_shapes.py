@@ -64,7 +64,7 @@ def test_predictive_shapes(vae, batch, family, encoder):
     assert ((res.ttc >= 0.25) & (res.ttc <= 4.0)).all() and (res.ttc_std >= 0).all()
     d = json.loads(json.dumps(res.to_dict()))
     assert d["config"]["encoder"] == encoder and len(d["ttc_mean"]) == B
-    assert (res.mcmc is not None) == (encoder == "mcmc")
+    assert (res.mcmc is not None) == (encoder in ("mcmc", "smc"))  # their own records
     if encoder == "mcmc":
         assert res.mcmc.samples.shape == (B, S, D)
         assert set(res.diagnostics) == {"r_hat", "ess", "divergences"}
