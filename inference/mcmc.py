@@ -177,7 +177,8 @@ class MCMCResult:
         return out
 
 
-def _import_arviz():
+def import_arviz():
+    """arviz, imported without its FutureWarnings (shared by the MCMC and SMC records)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)
         import arviz
@@ -374,7 +375,7 @@ def mcmc_encoder_posterior(
 
 def _summarise(chains: Tensor, stats: dict[str, Tensor], num_samples: int, seconds: float,
                config: dict) -> MCMCResult:  # fmt: skip
-    az = _import_arviz()
+    az = import_arviz()
     num_chains, per_chain, num_images, latent = chains.shape
     idata = az.from_dict(
         posterior={"z": chains.numpy()},

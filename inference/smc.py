@@ -81,19 +81,19 @@ class Reference(str, Enum):
 
 @dataclass
 class SMCResult:
-    """What one SMC run of the encoder posterior did.
+    r"""What one SMC run of the encoder posterior did.
 
     Attributes:
         samples: (B, N, D) equally weighted draws per image (the resampled particles after the
             final moves).
-        log_evidence: (B,) :math:`\\log \\hat p(x^*)`, nats.
+        log_evidence: (B,) :math:`\log \hat p(x^*)`, nats.
         num_temperatures: (B,) reweighting steps to reach temperature 1.
         ess_min: (B,) the smallest ESS of a reweighting step, as a fraction of N (``ess_target``
             unless ``max_temperatures`` forced the last step).
         accept_rate: (B,) mean acceptance probability of the moves.
         unique: (B,) share of distinct particles after the final moves.
         seconds: Wall time.
-        evaluations: Gradient evaluations of :math:`\\log p_\\theta(x^* \\mid z)` per particle
+        evaluations: Gradient evaluations of :math:`\log p_\theta(x^* \mid z)` per particle
             (the most any image used).
         config: The options.
     """
@@ -223,8 +223,12 @@ def smc_encoder_posterior(
             the particles).
         num_particles: N particles per image (default ``num_samples``; must be >= it).
         reference: :class:`Reference`: the encoder's q (default) or the prior.
-        reference_scale: ``encoder`` only: the factor on q's scale (a wider reference covers the
-            posterior where q is too confident; 1.5 by default).
+        reference_scale: The factor on the reference's scale (``laplace`` and ``encoder``): a
+            wider reference covers the posterior where the approximation is too confident.
+        mode_steps: ``laplace`` only: Adam steps of the mode search from the encoder mean.
+        newton_steps: ``laplace`` only: Newton refinements of the mode.
+        num_starts: ``laplace`` only: starts of the mode search per image (the encoder mean and
+            draws around it); the lowest-potential end point is kept.
         ess_target: ESS fraction each reweighting keeps (0 < x < 1).
         num_moves: Move transitions per particle after each reweighting.
         final_moves: Extra transitions at temperature 1 (to spread resampled duplicates).
@@ -337,7 +341,7 @@ def smc_encoder_posterior(
             ref_logdet = ref_chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (B,)
 
             def log_ref(z: Tensor, cols: Tensor) -> tuple[Tensor, Tensor]:
-                """log r(z) (N, b) and its gradient (N, b, D)."""
+                """Log r(z) (N, b) and its gradient (N, b, D)."""
                 diff = (z - ref_loc[cols]).unsqueeze(-1)  # (N, b, D, 1)
                 chol = ref_chol[cols]
                 u = torch.linalg.solve_triangular(chol, diff, upper=False)  # L^-1 (z - m)
@@ -355,8 +359,10 @@ def smc_encoder_posterior(
             whiten = ref_chol.clone()
 
             def move(cols, z_a, lt_a, g_a, b_a, steps):
-                """``steps`` HMC transitions of the particles of images ``cols`` at temperature
-                ``b_a`` (b,), in the coordinates u of z = W u (W = ``whiten[cols]``)."""
+                """``steps`` HMC transitions of the particles of images ``cols``.
+
+                At temperature ``b_a`` (b,), in the coordinates u of z = W u (W: ``whiten``).
+                """
                 evals[cols] += steps * leapfrog_steps
                 w_mat = whiten[cols]  # (b, D, D)
                 bb = b_a.float()[None, :, None]  # (1, b, 1)
@@ -478,12 +484,12 @@ def smc_r_hat(runs: list[Tensor] | Tensor) -> Tensor:
     Returns:
         (B,) the max over latent dims of R-hat.
     """
-    from ppl_ood.inference.mcmc import _import_arviz
+    from ppl_ood.inference.mcmc import import_arviz
 
     stack = torch.stack(list(runs)) if not torch.is_tensor(runs) else runs  # (R, B, N, D)
     if stack.shape[0] < 2:
         raise ValueError("runs: R-hat needs at least 2 independent runs")
-    az = _import_arviz()
+    az = import_arviz()
     idata = az.from_dict(
         posterior={"z": stack.permute(0, 2, 1, 3).cpu().numpy()},  # (chain, draw, B, D)
         dims={"z": ["image", "latent"]},

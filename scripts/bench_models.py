@@ -11,6 +11,9 @@ Three questions, each answered by a ratio measured against a baseline *in the sa
 * ``mcmc``: seconds per image for 100 NUTS/HMC posterior samples of the encoder posterior
   p(z | x*) after warm-up, with R-hat below 1.05 and no divergences, many images at once
   (target: at most 5 s per image).
+* ``encoder``: the SMC encoder posterior against that HMC on the same 64 images: seconds per
+  image for 100 draws (target: at most 1 s), R-hat over 4 independent runs (target: below
+  1.05 on 95 % of the images), its bf16 mode, and log p(x*) against the IWAE estimate.
 
 Usage::
 
@@ -19,8 +22,9 @@ Usage::
     python scripts/bench_models.py --part decision --vae runs/vae \
         --predictor runs/bbb runs/bootstrap --data runs/data/textures/test.h5
 
-The parts live in ``scripts/_bench_svi.py``, ``scripts/_bench_decision.py`` and
-``scripts/_bench_mcmc.py``; each exposes ``run(tiny: bool) -> dict``.
+The parts live in ``scripts/_bench_svi.py``, ``scripts/_bench_decision.py``,
+``scripts/_bench_mcmc.py`` and ``scripts/_bench_encoder.py``; each exposes
+``run(tiny: bool) -> dict``.
 """
 
 from __future__ import annotations
@@ -32,7 +36,12 @@ import os
 import sys
 from pathlib import Path
 
-PARTS = {"svi": "_bench_svi", "decision": "_bench_decision", "mcmc": "_bench_mcmc"}
+PARTS = {
+    "svi": "_bench_svi",
+    "decision": "_bench_decision",
+    "mcmc": "_bench_mcmc",
+    "encoder": "_bench_encoder",
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -83,6 +83,35 @@ def _vae_effect(metrics: dict) -> list[str]:
     return out
 
 
+def _smc_effect(metrics: dict) -> list[str]:
+    """Per set and motions subset: SMC rows minus amortized rows, and minus no VAE (measured).
+
+    Means over the 50-90 % autonomy levels of the subset tables (the same motions for every
+    row), on all crashes and, where the set has them, on the unfamiliar-object crashes.
+    """
+    out = []
+    for eval_set, d in metrics["sets"].items():
+        for st in d.get("subset_tables") or []:
+            parts = [("all crashes", st.get("table"))]
+            if st.get("by_cause"):
+                parts.append(("unfamiliar-object crashes", st["by_cause"]["unfamiliar"]["table"]))
+            for what, table in parts:
+                m = _means(table)
+                fams = [k[: -len(" + VAE (SMC)")] for k in m if k.endswith(" + VAE (SMC)")]
+                cells = []
+                for f in fams:
+                    smc = m[f + " + VAE (SMC)"]
+                    vs_q = f"{smc - m[f + ' + VAE']:+.1f}" if f + " + VAE" in m else "n/a"
+                    vs_none = f"{smc - m[f]:+.1f}" if f in m else "n/a"
+                    cells.append(f"{f} {vs_q} / {vs_none}")
+                if cells:
+                    out.append(
+                        f"- `{eval_set}` (first {st['motions']} motions), {what}: SMC minus "
+                        "amortized / minus no VAE: " + "; ".join(cells)
+                    )
+    return out
+
+
 #: "Methods alike on the training environments": the largest spread (points, mean over the
 #: autonomy levels) between the predictor rows that still counts as alike. Fixed before any run.
 ALIKE_POINTS = 5.0
@@ -184,6 +213,13 @@ def build_page(runs: list[Path], out: Path, notes: Path | None = None) -> str:
         if effect:
             parts.append("What the VAE changes (measured, points of crashes averted):\n")
             parts.append("\n".join(effect) + "\n")
+        smc = _smc_effect(metrics)
+        if smc:
+            parts.append(
+                "What sampling p(z | x*) by SMC changes against the amortized q(z | x*) and "
+                "against no VAE (points of crashes averted, mean over 50-90 %):\n"
+            )
+            parts.append("\n".join(smc) + "\n")
         for name, path in sorted(metrics.get("figures", {}).items()):
             src = run / "figures" / Path(path).name  # the run folder may have moved
             shutil.copyfile(src, dest / src.name)

@@ -27,7 +27,7 @@ LAYERS = [
     ("models", ["ppl_ood.models"]),
     ("inference", ["ppl_ood.inference"]),
     ("figures", ["ppl_ood.figures"]),
-    ("workflow", ["ppl_ood.workflow", "ppl_ood.testing"]),
+    ("workflow", ["ppl_ood.workflow", "ppl_ood.testing", "ppl_ood.closed_loop"]),
     ("experiment", ["ppl_ood.experiment"]),
     ("cli", ["ppl_ood.cli"]),
 ]  # fmt: skip

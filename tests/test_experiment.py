@@ -309,3 +309,44 @@ def test_reproduce_finds_a_user_scenario_with_scenarios_dir(tmp_path, monkeypatc
             "--out", str(tmp_path / "run")]  # fmt: skip
     assert cli_main(nope) == 2
     assert "--scenarios-dir" in capsys.readouterr().err
+
+
+def test_a_finished_run_is_extended_by_smc_rows_sharing_one_sampler_run(
+    tiny_run, tmp_path, monkeypatch
+):
+    """Adding an encoder to a finished run computes only its rows; the families share draws."""
+    import shutil
+
+    import ppl_ood.experiment.evaluate as evaluate
+
+    cfg, out, _ = tiny_run
+    folder = tmp_path / "run"
+    shutil.copytree(out, folder)
+    before = _mtimes(folder)
+    smc = {"families": ["deterministic", "bbb"], "motions": 12, "mode_steps": 5,
+           "num_particles": 8}  # fmt: skip
+    extended = load_experiment(
+        "obstacles", "quick", {**TINY, "encoders": {**TINY["encoders"], "smc": smc}}
+    )
+    monkeypatch.setattr(evaluate, "MIN_SUBSET_TABLE", 10)  # a table even for 12 motions
+    report = reproduce(extended, folder, workers=1, progress=False)
+    after = _mtimes(folder)
+    assert all(after[p] == t for p, t in before.items())  # nothing recomputed
+    run = Run(extended, folder)
+    new = {p for p in after if p not in before}
+    rows = [r for r in run.subset_rows() if r.encoder == "smc"]
+    assert {r.key for r in rows} == {"deterministic+vae-smc", "bbb+vae-smc"}
+    preds = {run.prediction(0, s, r) for s in extended.eval_sets for r in rows}
+    cache = set((folder / "seed_0" / "encoder_cache" / "smc").glob("*.safetensors"))
+    assert preds | cache == new
+    assert len(cache) == len(extended.eval_sets)  # one SMC run per set, read by both families
+    det = read_result(run.prediction(0, "test_cones", rows[0]))
+    bbb = read_result(run.prediction(0, "test_cones", rows[1]))
+    assert len(det["index"]) == 12 and np.array_equal(det["log_evidence"], bbb["log_evidence"])
+    (st,) = report["sets"]["test_cones"]["subset_tables"]
+    assert st["motions"] == 12 and st["encoders"] == ["smc"]
+    assert {"deterministic+vae", "deterministic+vae-smc", "bbb+vae-smc"} <= set(st["curves"])
+    line = report["sets"]["test_cones"]["subsets"]["bbb+vae-smc"]["seed_0"]
+    assert line["nll_median"] > 0 and "iwae_nll_median" in line
+    table = (folder / "table.md").read_text()
+    assert "the first 12 motions, with SMC" in table and "BBB + VAE (SMC)" in table

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 
 from ppl_ood import __version__
 from ppl_ood.cli import data as cli_data
+from ppl_ood.cli import drive as cli_drive
 from ppl_ood.cli import experiment as cli_experiment
 from ppl_ood.cli import models as cli_models
 from ppl_ood.cli.common import add_plugin_option, plugins_of
@@ -75,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli_data.register(sub)
     cli_models.register(sub)
     cli_experiment.register(sub)
+    cli_drive.register(sub)
     add_plugin_option(parser, top=True)
     return parser
 

@@ -286,8 +286,10 @@ def evaluate_run(run: Run) -> dict:
 
 
 def _cause_tables(run, loaded, betas, rules, names, seeds, unfamiliar, order=None) -> dict | None:
-    """Per cause (:data:`CAUSES`), the tables of ``loaded`` restricted to its crashes (None
-    without unfamiliar objects or crash attribution)."""
+    """Per cause (:data:`CAUSES`), the tables of ``loaded`` restricted to its crashes.
+
+    None without unfamiliar objects or crash attribution.
+    """
     if not unfamiliar:
         return None
     causes = {s: _by_cause(loaded[s], unfamiliar) for s in seeds}
@@ -367,8 +369,10 @@ def covers(cs: list[Curve]) -> bool:
 
 
 def _subset_record(m: dict, a: dict, nll: dict | None = None) -> dict:
-    """Scores of a subset row beside the amortized row restricted to the same motions (and,
-    for an encoder that estimates log p(x*), its NLL beside the IWAE one of ``nll``)."""
+    """Scores of a subset row beside the amortized row restricted to the same motions.
+
+    For an encoder that estimates log p(x*), also its NLL beside the IWAE one of ``nll``.
+    """
     keep = np.isin(a["index"], m["index"])
     a = _restrict(a, keep)
     a["seconds"] = a["seconds"] * keep.mean()

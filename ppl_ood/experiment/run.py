@@ -18,7 +18,6 @@ from ppl_ood.data.storage import num_motions
 from ppl_ood.experiment.config import RUN_IGNORED, TRAIN_SET, ExperimentConfig
 from ppl_ood.experiment.layout import NLL_ROW, Row, RunLayout
 
-
 #: Settings a finished run may change (``reproduce`` then computes only the new predictions).
 EXTENSIBLE = ("encoders", "encoder_options")
 
@@ -227,8 +226,10 @@ class Run(RunLayout):
         return {r.key: r for r in [*self.rows(), *self.subset_rows()]}
 
     def encoder_options(self, seed: int, encoder: str) -> dict:
-        """The encoder's options; an encoder that caches its draws caches them in the seed's
-        ``encoder_cache/<name>`` folder (unless its table names a folder)."""
+        """The encoder's options, with its cache folder where it caches its draws.
+
+        The folder is the seed's ``encoder_cache/<name>`` unless the encoder's table names one.
+        """
         from ppl_ood.registry import ENCODERS
 
         options = self.cfg.encoder_kwargs(encoder)
