@@ -138,6 +138,10 @@ def test_run_folder_has_config_metrics_tables_and_every_figure(tiny_run):
         "reconstructions",
         "latent_map",
         "drives",
+        "rule_scatter",
+        "ttc_histograms",
+        "curve_fan_familiar",
+        "curve_fan_unfamiliar",
     ):
         assert (out / "figures" / f"{name}.png").stat().st_size > 1000, name
     table = (out / "table.md").read_text()

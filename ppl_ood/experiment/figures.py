@@ -21,7 +21,7 @@ import numpy as np
 
 from ppl_ood.evaluation.curves import Curve
 from ppl_ood.experiment.config import TRAIN_SET
-from ppl_ood.experiment.layout import NLL_ROW, display_name
+from ppl_ood.experiment.layout import NLL_ROW, Row, display_name
 from ppl_ood.experiment.run import Run
 
 
@@ -107,6 +107,55 @@ def _latents(run: Run, vae):
     return latent_map_figure(latents, title=title)
 
 
+def _teaching(run: Run, vae) -> dict:
+    """The rule scatter over every set, and TTC samples and curves of two motions.
+
+    One familiar and one unfamiliar motion; the drive figure's family with the VAE, seed 0.
+    """
+    import torch
+
+    from ppl_ood.experiment.tasks import read_result
+    from ppl_ood.figures import curve_fan_figure, rule_scatter_figure, ttc_histogram_figure
+    from ppl_ood.inference.predictive import images_from_uint8, posterior_predictive
+    from ppl_ood.models.io import load_family
+    from ppl_ood.workflow import read_rows
+
+    c = run.cfg
+    fam_name = run.drive_row()
+    row = Row(fam_name, "amortized")
+    groups = {}
+    for eval_set in (TRAIN_SET, *c.test_envs):
+        path = run.prediction(0, eval_set, row)
+        if path.is_file():
+            r = read_result(path)
+            groups[eval_set] = (r["ttc_mean"], r["ttc_std"])
+    out = {}
+    if groups:
+        out["rule_scatter"] = rule_scatter_figure(
+            groups, title=f"{c.name}: {row.label}, mean vs std of the time to collision"
+        )
+    fam = load_family(run.checkpoint(0, fam_name))
+    picks = {"familiar (train env)": run.eval_indices(TRAIN_SET, 0)}
+    picks[f"unfamiliar ({c.test_envs[0]})"] = run.eval_indices(c.test_envs[0], 0)
+    samples, fans = {}, {}
+    for name, (files, idx) in picks.items():
+        r = read_rows(files, idx[:1])
+        res = posterior_predictive(
+            vae, fam, images_from_uint8(r["images"]), torch.as_tensor(r["actions"]),
+            num_samples=c.samples, ttc=c.ttc, seed=0,
+        )  # fmt: skip
+        samples[name] = res.ttc[:, 0].numpy()
+        fans[name] = res.probs[:, 0].numpy()
+    out["ttc_histograms"] = ttc_histogram_figure(
+        samples, title=f"{c.name}: {row.label}, the S time-to-collision samples of one motion"
+    )
+    for k, (name, p) in enumerate(fans.items()):
+        out[f"curve_fan_{'familiar' if k == 0 else 'unfamiliar'}"] = curve_fan_figure(
+            p, title=f"{c.name}, {name}: {len(p)} sampled curves ({row.label})"
+        )
+    return out
+
+
 def _drives(run: Run):
     from ppl_ood.experiment.tasks import read_result
     from ppl_ood.figures import Drive, drive_uncertainty_panels
@@ -170,6 +219,9 @@ def write_figures(run: Run, sets: dict) -> dict[str, str]:
     if (vae_dir / "meta.json").is_file():
         vae = load_vae(vae_dir)
         save("reconstructions", _reconstructions(run, vae))
+        if (run.checkpoint(0, run.drive_row()) / "meta.json").is_file():
+            for name, fig in _teaching(run, vae).items():
+                save(name, fig)
         save("latent_map", _latents(run, vae))
     if run.cfg.drive_envs and all(run.drive_file(e).is_file() for e in run.cfg.drive_envs):
         save("drives", _drives(run))

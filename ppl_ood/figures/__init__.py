@@ -15,14 +15,20 @@ function                               paper
 :func:`latent_map_figure`              Fig. 9: 2-D map of sampled latents and density differences
 :func:`drive_uncertainty_figure`       Fig. 5: a drive on the top-down map, coloured by uncertainty
 :func:`drive_uncertainty_panels`       Fig. 5 (a) and (b) side by side on one colour scale
+:func:`rule_scatter_figure`            teaching: mean vs std of the TTC with the rule's lines
+:func:`ttc_histogram_figure`           teaching: TTC samples of familiar and unfamiliar images
+:func:`curve_fan_figure`               teaching: the S sampled collision curves of one motion
+:func:`drive_animation`                ``ppl-ood drive``: a closed-loop drive as a GIF
 =====================================  ==========================================================
 """
 
+from ppl_ood.figures.closed_loop import drive_animation, drive_frame
 from ppl_ood.figures.common import DPI, FAMILY_COLOURS, NLL_COLOUR, save_figure
 from ppl_ood.figures.curves import CurveAxis, curves_figure, family_key
 from ppl_ood.figures.drives import Drive, drive_uncertainty_figure, drive_uncertainty_panels
 from ppl_ood.figures.images import NLLUnit, nll_histogram_figure, reconstructions_figure
 from ppl_ood.figures.latent import latent_map_figure
+from ppl_ood.figures.teaching import curve_fan_figure, rule_scatter_figure, ttc_histogram_figure
 
 __all__ = [
     "DPI",
@@ -31,12 +37,17 @@ __all__ = [
     "CurveAxis",
     "Drive",
     "NLLUnit",
+    "curve_fan_figure",
     "curves_figure",
+    "drive_animation",
+    "drive_frame",
     "drive_uncertainty_figure",
     "drive_uncertainty_panels",
     "family_key",
     "latent_map_figure",
     "nll_histogram_figure",
     "reconstructions_figure",
+    "rule_scatter_figure",
     "save_figure",
+    "ttc_histogram_figure",
 ]
