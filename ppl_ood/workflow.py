@@ -315,6 +315,13 @@ def predict_job(job: dict) -> dict:
             "config": records[0]["config"],
             "inference_data": str(record_dir),
         }
+    elif records and all("evaluations_per_particle" in r for r in records):  # smc
+        out[encoder.name] = {
+            "seconds_per_image": sum(r["seconds"] for r in records) / max(1, n),
+            "evaluations_per_particle": max(r["evaluations_per_particle"] for r in records),
+            "config": records[0]["config"],
+            "records": str(record_dir),
+        }
     return out
 
 

@@ -69,11 +69,12 @@ def test_train_and_predict_end_to_end(tmp_path, capsys, tiny_h5):
     code, _ = run(["train", "predictor", "--family", "bootstrap", "--members", 2, "--out",
                    fam_dir, *common], capsys)  # fmt: skip
     assert code == 0
-    for encoder in ("amortized", "none", "mcmc"):
+    for encoder in ("amortized", "none", "smc", "mcmc"):
         out = tmp_path / f"pred_{encoder}.json"
         argv = ["predict", "--vae", vae_dir, "--predictor", fam_dir, "--encoder", encoder,
                 "--data", tiny_h5, "--samples", 4, "--limit", 3, "--out", out, "--no-progress",
-                *(["--mcmc-warmup", 4] if encoder == "mcmc" else [])]  # fmt: skip
+                *(["--mcmc-warmup", 4] if encoder == "mcmc" else []),
+                *(["--encoder-option", "mode_steps=5"] if encoder == "smc" else [])]  # fmt: skip
         code, err = run(argv, capsys)
         assert code == 0, err
         d = json.loads(out.read_text())
@@ -82,7 +83,10 @@ def test_train_and_predict_end_to_end(tmp_path, capsys, tiny_h5):
         row = d["motions"][0]
         assert 0.25 <= row["ttc_mean"] <= 4.0 and row["ttc_std"] >= 0
         assert len(row["mean_probs"]) == 16
-        assert ("mcmc" in d) == (encoder == "mcmc")
+        assert ("mcmc" in d) == (encoder == "mcmc") and ("smc" in d) == (encoder == "smc")
+        if encoder == "smc":  # per motion: log p(x*) and the sampler's diagnostics
+            assert {"log_evidence", "num_temperatures", "ess_min"} <= set(row["smc"])
     assert (tmp_path / "pred_mcmc.mcmc" / "chunk_000" / "mcmc.nc").exists()
+    assert (tmp_path / "pred_smc.smc" / "chunk_000" / "smc.json").exists()
     code, err = run([*argv[:-2], "--encoder", "none", "--mcmc-warmup", 4], capsys)
     assert code == 2 and "--mcmc-warmup: only for --encoder mcmc" in err
