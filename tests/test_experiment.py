@@ -350,6 +350,8 @@ def test_a_finished_run_is_extended_by_smc_rows_sharing_one_sampler_run(
     (st,) = report["sets"]["test_cones"]["subset_tables"]
     assert st["motions"] == 12 and st["encoders"] == ["smc"]
     assert {"deterministic+vae", "deterministic+vae-smc", "bbb+vae-smc"} <= set(st["curves"])
+    # the NLL rule on SMC's own -log p(x*), beside the IWAE NLL
+    assert {"nll", "nll-smc"} <= set(st["curves"]) and "auroc_2s" in st["scores"]["nll-smc"][0]
     line = report["sets"]["test_cones"]["subsets"]["bbb+vae-smc"]["seed_0"]
     assert line["nll_median"] > 0 and "iwae_nll_median" in line
     table = (folder / "table.md").read_text()

@@ -38,7 +38,7 @@ from ppl_ood.evaluation.metrics import (
 from ppl_ood.evaluation.rules import evaluate_at, get_rule, sweep
 from ppl_ood.evaluation.tables import averted_table
 from ppl_ood.experiment.config import TRAIN_SET
-from ppl_ood.experiment.layout import DET_NLL, NLL_ROW, Row, display_name
+from ppl_ood.experiment.layout import DET_NLL, NLL_ENCODER_PREFIX, NLL_ROW, Row, display_name
 from ppl_ood.experiment.run import Run
 from ppl_ood.task import CRASH_STEP_2S
 
@@ -56,11 +56,12 @@ def _curve(row: str, r: dict, rules: dict[str, str]) -> Curve:
 
 def _scores(row: str, r: dict) -> dict:
     y = crashed_within_2s(r["collided"])
-    score = r["nll"] if row == NLL_ROW else r["mean_probs"][:, CRASH_STEP_2S]
+    is_nll = row == NLL_ROW or row.startswith(NLL_ENCODER_PREFIX)
+    score = r["nll"] if is_nll else r["mean_probs"][:, CRASH_STEP_2S]
     out = {"n_motions": int(len(y)), "n_crashes_2s": int(y.sum())}
     if 0 < y.sum() < len(y):
         out["auroc_2s"], out["aupr_2s"] = auroc(score, y), aupr(score, y)
-    if row != NLL_ROW:
+    if not is_nll:
         brier = brier_score(r["mean_probs"], r["collided"])
         ece = expected_calibration_error(r["mean_probs"], r["collided"])
         out |= {
@@ -352,7 +353,19 @@ def _subset_tables(run, seeds, eval_set, loaded, betas, rules, names, unfamiliar
         for fam in run.cfg.families:
             order += [Row(fam).key, Row(fam, "amortized").key]
             order += [r.key for r in rows if r.family == fam]
-        order += [NLL_ROW, DET_NLL]
+        order += [NLL_ROW]
+        # An encoder that estimates log p(x*) (smc) gives the NLL rule a sharper score.
+        rules = dict(rules)
+        for r in rows:
+            key = NLL_ENCODER_PREFIX + r.encoder
+            if key in order or not all("log_evidence" in sub_loaded[s][r.key] for s in seeds):
+                continue
+            for s in seeds:
+                own = sub_loaded[s][r.key]
+                sub_loaded[s][key] = {**own, "nll": -own["log_evidence"]}
+            rules[key] = "nll"
+            order.append(key)
+        order.append(DET_NLL)
         table = _table_of(run, sub_loaded, betas, rules, names, seeds, order=order)
         table |= {"motions": n, "encoders": sorted({r.encoder for r in rows})}
         by_cause = _cause_tables(run, sub_loaded, betas, rules, names, seeds, unfamiliar, order)

@@ -23,6 +23,8 @@ from ppl_ood.atomic import write_json_atomic
 NLL_ROW = "nll"
 #: The Deterministic + NLL baseline (computed from the ``deterministic`` and ``nll`` files).
 DET_NLL = "deterministic+nll"
+#: The NLL rule on an encoder's own estimate of -log p(x*) (``log_evidence``: ``smc``).
+NLL_ENCODER_PREFIX = "nll-"
 
 #: Table labels of the built-in families (others show their registered name).
 DISPLAY = {
@@ -96,6 +98,8 @@ def display_name(key: str, rows: dict[str, Row] | None = None) -> str:
         return "NLL"
     if key == DET_NLL:
         return "Deterministic + NLL"
+    if key.startswith(NLL_ENCODER_PREFIX):
+        return f"NLL ({key[len(NLL_ENCODER_PREFIX):].upper()})"
     if rows and key in rows:
         return rows[key].label
     return key
