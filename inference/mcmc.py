@@ -186,7 +186,8 @@ def import_arviz():
     return arviz
 
 
-def _resolve_likelihood(decoder: Any) -> Callable[[Tensor], Any]:
+def resolve_likelihood(decoder: Any) -> Callable[[Tensor], Any]:
+    """``decoder.likelihood`` (the VAE), or ``decoder`` itself when it is a callable."""
     if hasattr(decoder, "likelihood"):
         return decoder.likelihood
     if callable(decoder):
@@ -277,7 +278,7 @@ def mcmc_encoder_posterior(
         )
     if draws_per_chain is not None and draws_per_chain < 1:
         raise ValueError(f"draws_per_chain={draws_per_chain}: must be >= 1 (or None)")
-    likelihood = _resolve_likelihood(decoder)
+    likelihood = resolve_likelihood(decoder)
     images = images.detach()
     num_images = images.shape[0]
     if init_loc is None and hasattr(decoder, "encode"):

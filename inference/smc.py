@@ -40,7 +40,6 @@ import json
 import math
 import time
 import warnings
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -52,6 +51,7 @@ from torch import Tensor
 
 from ppl_ood.config import choose
 from ppl_ood.inference.hmc import laplace_whitening
+from ppl_ood.inference.mcmc import import_arviz, resolve_likelihood
 from ppl_ood.inference.precision import autocast
 
 __all__ = [
@@ -177,17 +177,6 @@ def _next_increment(ell: Tensor, remaining: Tensor, target: float, iters: int = 
     return torch.where(full, rem, step).to(remaining.dtype)
 
 
-def _resolve_likelihood(decoder: Any) -> Callable[[Tensor], Any]:
-    if hasattr(decoder, "likelihood"):
-        return decoder.likelihood
-    if callable(decoder):
-        return decoder
-    raise ValueError(
-        f"decoder: expected an object with .likelihood(z) or a callable z -> Distribution, "
-        f"got {type(decoder).__name__}"
-    )
-
-
 def smc_encoder_posterior(
     decoder: Any,
     images: Tensor,
@@ -270,7 +259,7 @@ def smc_encoder_posterior(
             "0 < ess_target < 1, moves >= 0, leapfrog_steps >= 1, step_size > 0, "
             "0 < target_accept < 1, max_temperatures >= 1, reference_scale > 0)"
         )
-    likelihood = _resolve_likelihood(decoder)
+    likelihood = resolve_likelihood(decoder)
     images = images.detach()
     num_images = images.shape[0]
     if init_loc is None and reference is not Reference.PRIOR and hasattr(decoder, "encode"):
@@ -484,8 +473,6 @@ def smc_r_hat(runs: list[Tensor] | Tensor) -> Tensor:
     Returns:
         (B,) the max over latent dims of R-hat.
     """
-    from ppl_ood.inference.mcmc import import_arviz
-
     stack = torch.stack(list(runs)) if not torch.is_tensor(runs) else runs  # (R, B, N, D)
     if stack.shape[0] < 2:
         raise ValueError("runs: R-hat needs at least 2 independent runs")
