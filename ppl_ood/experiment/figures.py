@@ -92,17 +92,24 @@ def _latents(run: Run, vae):
                 mu[:, None] + sd[:, None] * torch.randn(len(mu), c.latent_samples, mu.shape[1])
             ).numpy()
     title = f"{c.name}: t-SNE of sampled latents"
-    if "smc" in c.encoders and c.encoder_setting("smc")["families"]:
-        # The same unfamiliar images, their z drawn by SMC from p(z | x*) instead of from q.
-        from ppl_ood.inference.smc import smc_encoder_posterior
+    where = c.encoder_setting("smc") if "smc" in c.encoders else {"families": ()}
+    if where["families"]:
+        # The same unfamiliar images, their z drawn by SMC from p(z | x*) instead of from q: the
+        # draws of the prediction batches (batch k of seed 0 has seed k), read from the cache.
+        from ppl_ood.inference.encoders import get_encoder
 
-        opts = c.encoder_kwargs("smc")
-        opts.setdefault("num_particles", max(32, c.latent_samples))
+        enc = get_encoder("smc", **run.encoder_options(0, "smc"))
+        size = where["batch"]
         for e in c.test_envs:
             f, idx = run.eval_indices(e, 0)
-            x = images_from_uint8(read_images(f, idx[: c.latent_images]))
-            res = smc_encoder_posterior(vae, x, num_samples=c.latent_samples, seed=0, **opts)
-            latents[f"OOD: {e} (SMC)"] = res.samples.numpy()
+            subset = idx[: where["motions"]] if where["motions"] else idx
+            n = min(c.latent_images, len(subset))
+            zs = []
+            for k, start in enumerate(range(0, n, size)):  # whole batches, as predicted
+                x = images_from_uint8(read_images(f, subset[start : start + size]))
+                zs.append(enc.draw(vae, x, c.samples, seed=k).z)  # (S, b, D)
+            z = torch.cat(zs, 1)[: c.latent_samples, :n]  # (latent_samples, n, D)
+            latents[f"OOD: {e} (SMC)"] = z.transpose(0, 1).numpy()
         title += " (q draws, and SMC draws of p(z | x*) for the same test images)"
     return latent_map_figure(latents, title=title)
 
