@@ -85,7 +85,13 @@ def _drive(args: argparse.Namespace) -> int:
     summary_path = args.out / "summary.json"
     with output_lock(args.out, "--out"):
         done = json.loads(summary_path.read_text())["drives"] if summary_path.is_file() else []
-        drives, changed = [], False
+        drives = []
+
+        def save() -> None:  # this run's drives, and the earlier ones of other env/encoder
+            mine = {(d["env"], d["encoder"]) for d in drives}
+            kept = [d for d in done if (d["env"], d["encoder"]) not in mine]
+            write_json_atomic(summary_path, {"drives": drives + kept})
+
         for env, spec in specs.items():
             with World(spec) as world:
                 top, extent = world.top_down()
@@ -111,11 +117,7 @@ def _drive(args: argparse.Namespace) -> int:
                     save_figure(last, args.out / f"{stem}.png")
                     drives.append(rec.summary.to_dict() | {"settings": settings,
                                                            "animation": f"{stem}.gif"})
-                    changed = True
-                    write_json_atomic(summary_path, {"drives": drives + [
-                        d for d in done if d not in drives]})  # fmt: skip
-        if changed:
-            write_json_atomic(summary_path, {"drives": drives})
+                    save()  # after each drive: a killed run keeps the drives it finished
     print("env | encoder | crashes | interventions | metres | crashes/100 m | interventions/100 m")
     for d in drives:
         print(f"{d['env']} | {d['encoder']} | {d['crashes']} | {d['interventions']} | "

@@ -277,10 +277,11 @@ def evaluate_run(run: Run) -> dict:
                 "no crash attribution in these predictions (data of schema_version 1): the "
                 "tables by cause are left out; regenerate the data to get them"
             )
-        sub = _subsets(run, seeds, eval_set)
+        found = {s: _load_subset_rows(run, s, eval_set) for s in seeds}
+        sub = _subsets(run, seeds, loaded, found)
         if sub:
             sets[eval_set]["subsets"] = sub
-        tables = _subset_tables(run, seeds, eval_set, loaded, betas, rules, names, unfamiliar)
+        tables = _subset_tables(run, seeds, loaded, found, betas, rules, names, unfamiliar)
         if tables:
             sets[eval_set]["subset_tables"] = tables
     return sets
@@ -321,15 +322,21 @@ def _restrict(r: dict, keep: np.ndarray) -> dict:
             for k, v in r.items()}  # fmt: skip
 
 
-def _subset_tables(run, seeds, eval_set, loaded, betas, rules, names, unfamiliar) -> list[dict]:
+def _load_subset_rows(run: Run, seed: int, eval_set: str) -> dict[str, dict]:
+    """The stored predictions of the subset rows (encoders on the first motions only)."""
+    from ppl_ood.experiment.tasks import read_result
+
+    paths = {r.key: run.prediction(seed, eval_set, r) for r in run.subset_rows()}
+    return {k: read_result(p) for k, p in paths.items() if p.is_file()}
+
+
+def _subset_tables(run, seeds, loaded, subset, betas, rules, names, unfamiliar) -> list[dict]:
     """Tables of the encoders evaluated on the first ``motions`` motions (>= MIN_SUBSET_TABLE).
 
     Per such ``motions`` value: every family's rows without VAE, with the amortized VAE and
     with each subset encoder, NLL and Det + NLL, all restricted to the same motions (curves,
     the Table-I table, scores; by cause where the set has unfamiliar objects).
     """
-    from ppl_ood.experiment.tasks import read_result
-
     by_n: dict[int, list[Row]] = {}
     for row in run.subset_rows():
         n = run.cfg.encoder_setting(row.encoder)["motions"]
@@ -339,8 +346,7 @@ def _subset_tables(run, seeds, eval_set, loaded, betas, rules, names, unfamiliar
     for n, rows in sorted(by_n.items()):
         sub_loaded = {}
         for s in seeds:
-            found = {r.key: run.prediction(s, eval_set, r) for r in rows}
-            found = {k: read_result(p) for k, p in found.items() if p.is_file()}
+            found = {r.key: subset[s][r.key] for r in rows if r.key in subset[s]}
             if not found:
                 continue
             index = next(iter(found.values()))["index"]
@@ -413,18 +419,17 @@ def _subset_record(m: dict, a: dict, nll: dict | None = None) -> dict:
     return out
 
 
-def _subsets(run: Run, seeds: list[int], eval_set: str) -> dict | None:
-    """Per subset row (an encoder evaluated on the first motions only) and seed, its record."""
-    from ppl_ood.experiment.tasks import read_result
+def _subsets(run: Run, seeds: list[int], loaded: dict, subset: dict) -> dict | None:
+    """Per subset row (an encoder evaluated on the first motions only) and seed, its record.
 
+    ``loaded`` and ``subset``: seed -> row key -> the predictions already read.
+    """
     out: dict[str, dict] = {}
     for row in run.subset_rows():
-        amortized = Row(row.family, "amortized", row.recon)
+        amortized = Row(row.family, "amortized", row.recon).key
         for s in seeds:
-            path, amort = run.prediction(s, eval_set, row), run.prediction(s, eval_set, amortized)
-            if path.is_file() and amort.is_file():
-                nll_path = run.prediction(s, eval_set, NLL_ROW)
-                nll = read_result(nll_path) if nll_path.is_file() else None
-                rec = _subset_record(read_result(path), read_result(amort), nll)
+            if row.key in subset[s] and amortized in loaded[s]:
+                rec = _subset_record(subset[s][row.key], loaded[s][amortized],
+                                     loaded[s].get(NLL_ROW))  # fmt: skip
                 out.setdefault(row.key, {"label": row.label})[f"seed_{s}"] = rec
     return out or None
