@@ -1,6 +1,8 @@
 # The two commands of the README:
 #   make run    the main job: `ppl-ood reproduce textures --preset quick` (<= 15 min), prints the table
 #   make test   install what the tests need, lint, and run the test suite (what CI runs)
+#   make tutorial   every chapter of tutorials/ at the tutorial's scale, claims checked (<= 10 min)
+#   make notebooks  the chapters as executed notebooks in runs/tutorial/notebooks ([tutorial] extra)
 #
 # torch is installed first and pinned: on this project's machines `torch==2.13.0` is a CPU
 # build that pip takes from local disk; any other spec downloads a multi-GB CUDA build.
@@ -12,7 +14,7 @@ RUN_DIR ?= runs/textures-quick
 DATA_DIR ?= runs/quick
 BIN := $(VENV)/bin
 
-.PHONY: install run data test clean
+.PHONY: install run data test tutorial notebooks clean
 
 $(BIN)/.installed: pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +34,13 @@ data: install
 test: install
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
+
+tutorial: install
+	$(BIN)/python -m ppl_ood.tutorial --scale full
+
+notebooks: install
+	$(BIN)/python -m pip install --quiet -e ".[tutorial]"
+	$(BIN)/python -m ppl_ood.tutorial --notebooks runs/tutorial/notebooks
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

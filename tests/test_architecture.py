@@ -29,6 +29,7 @@ LAYERS = [
     ("figures", ["ppl_ood.figures"]),
     ("workflow", ["ppl_ood.workflow", "ppl_ood.testing", "ppl_ood.closed_loop"]),
     ("experiment", ["ppl_ood.experiment"]),
+    ("tutorial", ["ppl_ood.tutorial"]),
     ("cli", ["ppl_ood.cli"]),
 ]  # fmt: skip
 #: Lower layers that a layer must not import although they are below it (the simulator and the

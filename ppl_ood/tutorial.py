@@ -1,0 +1,525 @@
+"""The tutorial's machinery (``tutorials/``): its scale, its cached run, its claims, its runner.
+
+The chapters are jupytext percent scripts (``tutorials/NN_name.py``, ``# %%`` cells) that run
+with plain ``python`` and render to notebooks (``make notebooks``). Each one starts with
+:func:`chapter`, which gives it a :class:`Tutorial`:
+
+* :meth:`Tutorial.run` is the textures experiment at the tutorial's scale (the ``tutorial``
+  preset of ``ppl_ood/experiment/presets/textures.toml``), generated and trained once and cached
+  under ``runs/tutorial/`` (every stage skips what is done, so the first chapter that needs it
+  pays, and a rerun costs nothing);
+* :meth:`Tutorial.say` prints the prose that quotes numbers: every number the text quotes is
+  computed by the run, never typed into a markdown cell;
+* :meth:`Tutorial.claim` states a claim of the text with the values it rests on. At the
+  ``full`` scale a claim that does not hold stops the chapter (:class:`ClaimFailed`); at the
+  ``tiny`` scale (the test suite: models trained for one epoch on 48 motions) the claims are
+  computed and recorded but not checked, since nothing is learned at that scale;
+* :meth:`Tutorial.show` saves a figure under ``runs/tutorial/figures/<chapter>/`` (and shows it
+  inline in a notebook).
+
+:func:`run_chapters` (``python -m ppl_ood.tutorial``, ``make tutorial``) runs every chapter of
+:data:`CHAPTERS` in order, in this process, and writes each chapter's seconds and claims to
+``runs/tutorial/tutorial.json``. The environment variables ``PPL_OOD_TUTORIAL_SCALE``
+(``full`` or ``tiny``) and ``PPL_OOD_TUTORIAL_DIR`` (the cache folder) let a chapter run alone
+at either scale: ``PPL_OOD_TUTORIAL_SCALE=tiny python tutorials/01_task_and_data.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import runpy
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "CHAPTERS",
+    "SCALES",
+    "TINY",
+    "ClaimFailed",
+    "Tutorial",
+    "chapter",
+    "chapter_files",
+    "notebooks",
+    "prepare",
+    "run_chapters",
+    "source_of",
+    "summary_markdown",
+]
+
+#: The chapters, in order (file stems under ``tutorials/``). A chapter file that is not listed
+#: here is an error of :func:`chapter_files` (and of the test suite).
+CHAPTERS = (
+    "01_task_and_data",
+    "02_overconfident_net",
+    "03_bayesian_weights",
+    "04_vae",
+    "05_joint_model",
+    "06_encoder_posterior",
+    "07_risk_averse",
+    "08_when_it_fails",
+    "09_your_own_family",
+    "10_exercises",
+)
+
+#: ``full``: the tutorial's scale (every claim checked); ``tiny``: the test suite's.
+SCALES = ("full", "tiny")
+
+#: The experiment's settings at the tiny scale (over the ``tutorial`` preset): every stage runs,
+#: in seconds, and every set still has crashes and non-crashes.
+TINY: dict[str, Any] = {
+    "motions": 48,
+    "predictor_epochs": 1,
+    "samples": 3,
+    "test_motions": 24,
+    "train_eval_motions": 16,
+    "nll_samples": 2,
+    "vae": {"epochs": 1},
+    "families": {"bootstrap": {"num_members": 2}},
+}
+
+ENV_SCALE = "PPL_OOD_TUTORIAL_SCALE"
+ENV_DIR = "PPL_OOD_TUTORIAL_DIR"
+#: The experiment and preset the tutorial's run is.
+EXPERIMENT, PRESET = "textures", "tutorial"
+
+
+class ClaimFailed(AssertionError):
+    """A claim of the tutorial's text did not hold at the full scale."""
+
+
+@dataclass
+class Tutorial:
+    """One chapter's handle on the tutorial (made by :func:`chapter`).
+
+    Attributes:
+        name: The chapter (its file stem).
+        scale: ``full`` or ``tiny``.
+        root: The cache folder (``runs/tutorial`` by default).
+        claims: The claims stated so far: text, values, whether they hold.
+    """
+
+    name: str
+    scale: str
+    root: Path
+    claims: list[dict] = field(default_factory=list)
+    _run: Any = None
+
+    @property
+    def full(self) -> bool:
+        """Whether this is the full scale (claims are checked)."""
+        return self.scale == "full"
+
+    def pick(self, full: Any, tiny: Any) -> Any:
+        """``full`` at the full scale, ``tiny`` at the tiny one (sizes of a chapter's own work)."""
+        return full if self.full else tiny
+
+    def config(self):
+        """The experiment config of the tutorial's run at this scale."""
+        from ppl_ood.experiment import load_experiment
+
+        return load_experiment(EXPERIMENT, PRESET, None if self.full else TINY)
+
+    def run(self):
+        """The tutorial's run folder, generated, trained and predicted (cached; resumes).
+
+        The stages run in a child process (``python -m ppl_ood.tutorial --prepare``): their
+        worker processes re-import the main module, which must not be a chapter script.
+
+        Returns:
+            The :class:`ppl_ood.experiment.Run`.
+        """
+        if self._run is not None:
+            return self._run
+        import subprocess
+
+        from ppl_ood.experiment import Run
+
+        run = Run(self.config(), self.root / EXPERIMENT, workers=2, progress=True)
+        if not _prepared(run):
+            cmd = [sys.executable, "-m", "ppl_ood.tutorial", "--prepare", "--scale", self.scale,
+                   "--dir", str(self.root)]  # fmt: skip
+            subprocess.run(cmd, check=True)
+        self._run = run
+        return run
+
+    def predictions(self, eval_set: str, family: str, encoder: str = "none") -> dict:
+        """The stored predictions of one row on one evaluated set (seed 0).
+
+        Returns:
+            ``ttc_mean``, ``ttc_std`` (N,), ``mean_probs``, ``collided`` (N, 16), ``index`` (N,)
+            and the crash attribution, as :func:`ppl_ood.experiment.tasks.read_result`.
+        """
+        from ppl_ood.experiment import Row
+        from ppl_ood.experiment.tasks import read_result
+
+        return read_result(self.run().prediction(0, eval_set, Row(family, encoder)))
+
+    def nll(self, eval_set: str) -> dict:
+        """The VAE's NLL of every evaluated image of ``eval_set`` (``nll`` (N,), nats per image)."""
+        from ppl_ood.experiment.layout import NLL_ROW
+        from ppl_ood.experiment.tasks import read_result
+
+        return read_result(self.run().prediction(0, eval_set, NLL_ROW))
+
+    def say(self, text: str) -> None:
+        """Print prose that quotes numbers computed by the run."""
+        print(text, flush=True)
+
+    def claim(self, text: str, holds: bool, **values: Any) -> bool:
+        """State a claim of the text; at the full scale it must hold.
+
+        Args:
+            text: The claim, in the words of the text.
+            holds: Whether it holds on this run.
+            **values: The numbers it rests on (recorded and printed).
+
+        Returns:
+            ``holds``.
+
+        Raises:
+            ClaimFailed: At the full scale, when the claim does not hold.
+        """
+        holds = bool(holds)
+        shown = {k: _plain(v) for k, v in values.items()}
+        self.claims.append({"claim": text, "holds": holds, "values": shown})
+        mark = "holds" if holds else ("DOES NOT HOLD" if self.full else "not met (tiny scale)")
+        print(f"[claim {mark}] {text}  {json.dumps(shown)}", flush=True)
+        if self.full and not holds:
+            raise ClaimFailed(f"{self.name}: {text} does not hold: {shown}")
+        return holds
+
+    def figure_path(self, name: str) -> Path:
+        """Where the figure ``name`` of this chapter is saved (a PNG)."""
+        return self.root / "figures" / self.name / f"{name}.png"
+
+    def show(self, fig, name: str) -> Path:
+        """Save ``fig`` under the chapter's figure folder; show it inline in a notebook."""
+        from ppl_ood.figures.common import save_figure
+
+        path = save_figure(fig, self.figure_path(name))
+        if "ipykernel" in sys.modules:  # a notebook (make notebooks): show the saved image
+            from IPython.display import Image, display
+
+            display(Image(filename=str(path)))
+        print(f"figure: {path}", flush=True)
+        return path
+
+
+def source_of(obj: Any) -> str:
+    """The source of a function or class, also of a class defined in a notebook cell.
+
+    ``inspect.getsource`` finds a class through its module's file, which a notebook's
+    ``__main__`` does not have (Python < 3.13); then the class is found in the source of the
+    cell that defined its methods.
+    """
+    import ast
+    import inspect
+    import linecache
+
+    try:
+        return inspect.getsource(obj)
+    except (OSError, TypeError):
+        if not inspect.isclass(obj):
+            raise
+    for member in vars(obj).values():
+        code = getattr(getattr(member, "__func__", member), "__code__", None)
+        if code is None:
+            continue
+        text = "".join(linecache.getlines(code.co_filename))
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.ClassDef) and node.name == obj.__name__:
+                start = min([node.lineno, *(d.lineno for d in node.decorator_list)])
+                return "\n".join(text.splitlines()[start - 1 : node.end_lineno]) + "\n"
+    raise OSError(f"source of {obj!r} not found")
+
+
+def _plain(v: Any) -> Any:
+    """A JSON-able copy of a claim's value (numpy scalars and arrays to Python numbers)."""
+    import numpy as np
+
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, (np.floating, float)):
+        return round(float(v), 4)
+    if isinstance(v, (np.integer, np.bool_)):
+        return v.item()
+    return v
+
+
+def _prepared(run) -> bool:
+    """Whether every stage of the tutorial's run is finished (``config.json`` lists seed 0)."""
+    path = run.root / "config.json"
+    try:
+        return 0 in json.loads(path.read_text()).get("seeds", [])
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def prepare(scale: str = "full", root: str | Path | None = None) -> Path:
+    """Generate, train and predict the tutorial's run (each stage skips what is done).
+
+    Returns:
+        The run folder.
+    """
+    from ppl_ood.experiment import Run
+    from ppl_ood.lock import output_lock
+
+    tut = Tutorial("prepare", scale, Path(root) if root is not None else default_root(scale))
+    run = Run(tut.config(), tut.root / EXPERIMENT, workers=2, progress=True)
+    with output_lock(run.root, "--dir", "the tutorial"):
+        run.write_config()
+        run.data()
+        run.train(0)
+        run.predict(0)
+        run.mark_done(0)
+    return run.root
+
+
+_CURRENT: dict[str, Tutorial] = {}
+
+
+def _scale_from_env() -> str:
+    scale = os.environ.get(ENV_SCALE, "full")
+    if scale not in SCALES:
+        raise ValueError(f"{ENV_SCALE}={scale!r}: use one of {', '.join(SCALES)}")
+    return scale
+
+
+def default_root(scale: str) -> Path:
+    """The cache folder of a scale: ``runs/tutorial`` (full) or ``runs/tutorial-tiny``."""
+    return Path("runs/tutorial" if scale == "full" else "runs/tutorial-tiny")
+
+
+def chapter(name: str) -> Tutorial:
+    """The handle of chapter ``name`` (call it first in a chapter).
+
+    The scale and the cache folder come from ``PPL_OOD_TUTORIAL_SCALE`` and
+    ``PPL_OOD_TUTORIAL_DIR`` (defaults: ``full``, ``runs/tutorial``). Pyro's parameter store is
+    cleared, so chapters run one after the other in a process do not share parameters.
+    """
+    import pyro
+
+    name = Path(name).stem
+    if name not in CHAPTERS:
+        raise ValueError(f"chapter: {name!r} is not in ppl_ood.tutorial.CHAPTERS; list it there")
+    scale = _scale_from_env()
+    root = Path(os.environ.get(ENV_DIR) or default_root(scale))
+    pyro.clear_param_store()
+    tut = Tutorial(name, scale, root)
+    _CURRENT["last"] = tut
+    return tut
+
+
+def chapter_files(folder: str | Path = "tutorials") -> list[Path]:
+    """The chapter files of ``folder`` in the order of :data:`CHAPTERS`.
+
+    Raises:
+        ValueError: When a chapter file is not listed in :data:`CHAPTERS`, or a listed one is
+            missing (the message names them).
+    """
+    folder = Path(folder)
+    found = sorted(p.stem for p in folder.glob("[0-9][0-9]_*.py"))
+    unlisted = [f for f in found if f not in CHAPTERS]
+    missing = [c for c in CHAPTERS if c not in found]
+    if unlisted or missing:
+        raise ValueError(
+            f"{folder}: chapter files not in ppl_ood.tutorial.CHAPTERS: {unlisted}; listed but "
+            f"missing: {missing}; list every chapter there, in order"
+        )
+    return [folder / f"{c}.py" for c in CHAPTERS]
+
+
+def run_chapters(
+    scale: str = "full",
+    root: str | Path | None = None,
+    folder: str | Path = "tutorials",
+    only: list[str] | None = None,
+) -> dict:
+    """Run the chapters in order in this process; record seconds and claims per chapter.
+
+    Args:
+        scale: ``full`` or ``tiny``.
+        root: The cache folder (default :func:`default_root`).
+        folder: The chapters' folder.
+        only: Chapter names (or their number prefixes, ``"05"``) to run; None runs all.
+
+    Returns:
+        The record written to ``ROOT/tutorial.json``: per chapter its seconds and claims.
+
+    Raises:
+        ClaimFailed: When a claim fails at the full scale (the record so far is written).
+    """
+    from ppl_ood.atomic import write_json_atomic
+
+    if scale not in SCALES:
+        raise ValueError(f"scale (--scale): use one of {', '.join(SCALES)}, got {scale!r}")
+    files = chapter_files(folder)
+    if only:
+        unknown = [o for o in only if not any(f.stem.startswith(o) for f in files)]
+        if unknown:
+            raise ValueError(f"only (--only): no chapter {unknown}; chapters: {list(CHAPTERS)}")
+        files = [f for f in files if any(f.stem.startswith(o) for o in only)]
+    root = Path(root) if root is not None else default_root(scale)
+    old = {ENV_SCALE: os.environ.get(ENV_SCALE), ENV_DIR: os.environ.get(ENV_DIR)}
+    os.environ[ENV_SCALE], os.environ[ENV_DIR] = scale, str(root)
+    record_path = root / "tutorial.json"
+    record: dict = {"scale": scale, "chapters": {}}
+    if record_path.is_file():
+        try:
+            prev = json.loads(record_path.read_text())
+            if prev.get("scale") == scale:
+                record["chapters"] = dict(prev.get("chapters", {}))
+        except (OSError, json.JSONDecodeError):
+            pass  # a damaged record is rewritten
+    t_all = time.perf_counter()
+    try:
+        for path in files:
+            print(f"\n=== {path.stem} ===", flush=True)
+            _CURRENT.pop("last", None)
+            t0 = time.perf_counter()
+            failed = None
+            try:
+                runpy.run_path(str(path), run_name="__main__")
+            except ClaimFailed as e:
+                failed = e
+            seconds = time.perf_counter() - t0
+            tut = _CURRENT.get("last")
+            record["chapters"][path.stem] = {
+                "seconds": round(seconds, 1),
+                "claims": tut.claims if tut is not None else [],
+                "failed": str(failed) if failed else None,
+            }
+            record["seconds"] = round(time.perf_counter() - t_all, 1)
+            root.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(record_path, record)
+            print(f"=== {path.stem}: {seconds:.1f} s ===", flush=True)
+            if failed is not None:
+                raise failed
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return record
+
+
+def notebooks(
+    out: str | Path = "runs/tutorial/notebooks",
+    folder: str | Path = "tutorials",
+    execute: bool = True,
+    timeout: int = 900,
+) -> list[Path]:
+    """Render every chapter to a notebook (jupytext) and run it (nbclient), at the full scale.
+
+    Needs the ``tutorial`` extra (``pip install -e ".[tutorial]"``: jupytext, nbclient,
+    ipykernel). The kernels run in the current folder, so they share the cached run of
+    ``runs/tutorial`` with ``make tutorial``.
+
+    Args:
+        out: Folder of the ``.ipynb`` files.
+        folder: The chapters' folder.
+        execute: Run each notebook (else only convert).
+        timeout: Seconds a cell may take.
+
+    Returns:
+        The notebooks written.
+    """
+    try:
+        import jupytext
+        from nbclient import NotebookClient
+    except ImportError as e:
+        raise RuntimeError(
+            f"notebooks need the tutorial extra ({e.name} is missing): pip install -e "
+            '".[tutorial]" (or make notebooks)'
+        ) from None
+    from ppl_ood.atomic import write_text_atomic
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for path in chapter_files(folder):
+        nb = jupytext.read(path)
+        if execute:
+            print(f"running {path.stem} ...", flush=True)
+            env_scale = os.environ.get(ENV_SCALE)
+            os.environ[ENV_SCALE] = "full"
+            try:
+                NotebookClient(nb, timeout=timeout, kernel_name="python3",
+                               resources={"metadata": {"path": str(Path.cwd())}}).execute()
+            finally:
+                if env_scale is None:
+                    os.environ.pop(ENV_SCALE, None)
+                else:
+                    os.environ[ENV_SCALE] = env_scale
+        target = out / f"{path.stem}.ipynb"
+        write_text_atomic(target, jupytext.writes(nb, fmt="ipynb"))
+        written.append(target)
+    return written
+
+
+def summary_markdown(record: dict) -> str:
+    """The per-chapter table (seconds, claims held / stated) of a ``tutorial.json`` record."""
+    lines = ["| chapter | seconds | claims (held / stated) |", "|:--|--:|--:|"]
+    for name, c in record["chapters"].items():
+        held = sum(x["holds"] for x in c["claims"])
+        lines.append(f"| {name} | {c['seconds']:.1f} | {held} / {len(c['claims'])} |")
+    total = sum(c["seconds"] for c in record["chapters"].values())
+    lines.append(f"| all | {total:.1f} | |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ppl_ood.tutorial [--scale full|tiny] [--only 05 ...] [--dir DIR]``."""
+    ap = argparse.ArgumentParser(prog="python -m ppl_ood.tutorial", description=__doc__)
+    ap.add_argument("--scale", default="full", choices=SCALES)
+    ap.add_argument("--only", nargs="*", default=None, help="chapter names or number prefixes")
+    ap.add_argument("--dir", default=None, help="cache folder (default runs/tutorial)")
+    ap.add_argument("--chapters", default="tutorials", help="the chapters' folder")
+    ap.add_argument("--prepare", action="store_true", help="only build the cached run")
+    ap.add_argument("--summary", default=None, metavar="JSON",
+                    help="print the table of a tutorial.json record instead")
+    ap.add_argument("--notebooks", default=None, metavar="OUT",
+                    help="render and run every chapter as a notebook into OUT instead")
+    a = ap.parse_args(argv)
+    if a.summary:
+        print(summary_markdown(json.loads(Path(a.summary).read_text())))
+        return 0
+    if a.prepare:
+        print(f"tutorial: run folder {prepare(a.scale, a.dir)}")
+        return 0
+    if a.notebooks:
+        try:
+            for path in notebooks(a.notebooks, a.chapters):
+                print(f"notebook: {path}")
+        except (RuntimeError, ValueError) as e:
+            print(f"tutorial: {e}", file=sys.stderr)
+            return 2
+        return 0
+    try:
+        record = run_chapters(a.scale, a.dir, a.chapters, a.only)
+    except ClaimFailed as e:
+        print(f"tutorial: a claim failed: {e}", file=sys.stderr)
+        return 1
+    except ValueError as e:
+        print(f"tutorial: {e}", file=sys.stderr)
+        return 2
+    print("\n" + summary_markdown(record))
+    return 0
+
+
+if __name__ == "__main__":
+    # The chapters import ppl_ood.tutorial: run that module's main, not this __main__ copy, so
+    # that the claims the chapters record are the ones this runner reads.
+    from ppl_ood.tutorial import main as _main
+
+    raise SystemExit(_main())
