@@ -1,0 +1,85 @@
+"""The tutorial (tutorials/): every chapter listed and run at the tiny scale; the claim machinery.
+
+The full scale (`make tutorial`, every claim checked) takes minutes and is not run here; at the
+tiny scale (models of one epoch on 48 motions) the claims are computed and recorded, not checked.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ppl_ood.tutorial import CHAPTERS, ClaimFailed, Tutorial, chapter, chapter_files
+
+ROOT = Path(__file__).resolve().parents[1]
+FOLDER = ROOT / "tutorials"
+
+
+def test_every_chapter_file_is_listed_in_order():
+    files = chapter_files(FOLDER)
+    assert [f.stem for f in files] == list(CHAPTERS)
+    on_disk = sorted(p.stem for p in FOLDER.glob("[0-9][0-9]_*.py"))
+    assert on_disk == sorted(CHAPTERS)
+
+
+def test_an_unlisted_or_missing_chapter_is_an_error(tmp_path):
+    copy = tmp_path / "tutorials"
+    shutil.copytree(FOLDER, copy)
+    (copy / "11_extra.py").write_text("# %%\nprint('not listed')\n")
+    with pytest.raises(ValueError, match=r"not in ppl_ood.tutorial.CHAPTERS: \['11_extra'\]"):
+        chapter_files(copy)
+    (copy / "11_extra.py").unlink()
+    (copy / "04_vae.py").unlink()
+    with pytest.raises(ValueError, match=r"missing: \['04_vae'\]"):
+        chapter_files(copy)
+
+
+@pytest.mark.parametrize("name", CHAPTERS)
+def test_each_chapter_is_a_percent_script_that_opens_with_the_science(name):
+    text = (FOLDER / f"{name}.py").read_text()
+    assert "format_name: percent" in text and text.count("# %%") >= 3
+    first_markdown = text.split("# %% [markdown]", 1)[1].split("# %%", 1)[0]
+    assert re.search(r"Sec\. [IVX]+", first_markdown), f"{name}: cite the paper's sections"
+    assert f'chapter("{name}")' in text
+    assert "tut.claim(" in text, f"{name}: state at least one claim"
+
+
+def test_claims_stop_at_full_scale_and_are_recorded_at_tiny(tmp_path):
+    full = Tutorial("01_task_and_data", "full", tmp_path)
+    assert full.claim("holds", True, x=1.0) is True
+    with pytest.raises(ClaimFailed, match="does not hold"):
+        full.claim("fails", False, x=2.0)
+    tiny = Tutorial("01_task_and_data", "tiny", tmp_path)
+    assert tiny.claim("fails", False, x=2.0) is False
+    assert tiny.claims == [{"claim": "fails", "holds": False, "values": {"x": 2.0}}]
+
+
+def test_chapter_names_and_scales_are_checked(monkeypatch):
+    with pytest.raises(ValueError, match="not in ppl_ood.tutorial.CHAPTERS"):
+        chapter("99_nothing")
+    monkeypatch.setenv("PPL_OOD_TUTORIAL_SCALE", "huge")
+    with pytest.raises(ValueError, match="PPL_OOD_TUTORIAL_SCALE='huge'"):
+        chapter("01_task_and_data")
+
+
+def test_every_chapter_runs_at_the_tiny_scale(tmp_path):
+    """All chapters in order, in one process (as `make tutorial`), from an empty cache."""
+    root = tmp_path / "tutorial"
+    cmd = [sys.executable, "-m", "ppl_ood.tutorial", "--scale", "tiny", "--dir", str(root),
+           "--chapters", str(FOLDER)]  # fmt: skip
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    record = json.loads((root / "tutorial.json").read_text())
+    assert record["scale"] == "tiny" and list(record["chapters"]) == list(CHAPTERS)
+    for name, c in record["chapters"].items():
+        assert c["failed"] is None and c["claims"], name
+        assert all(isinstance(x["holds"], bool) for x in c["claims"]), name
+    figures = {p.parent.name for p in (root / "figures").rglob("*.png")}
+    assert {"01_task_and_data", "05_joint_model", "07_risk_averse"} <= figures
+    assert "| all |" in done.stdout  # the per-chapter summary

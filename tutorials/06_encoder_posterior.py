@@ -1,0 +1,118 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 6. Amortized vs sampled encoder posterior
+#
+# The method needs p(z | x*), the posterior over latents of the *test* image. The VAE's
+# encoder q(z | x*) is trained on training images only, so on an unfamiliar x* it is itself
+# out of distribution, the weak point the paper names (Sec. VI): "the encoder ... may be
+# overconfident", with sampling the posterior by MCMC as the suggested remedy.
+#
+# p(z | x*) ∝ N(z; 0, I) p(x* | z) can be sampled without the encoder. This chapter compares,
+# on a few images under the unseen dark ceiling:
+#
+# * the amortized q(z | x*);
+# * HMC (`ppl_ood.inference.mcmc`), several chains per image; R-hat compares the chains: near
+#   1 when they agree, above 1.05 when they have not mixed;
+# * tempered sequential Monte Carlo (`ppl_ood.inference.smc`), which moves particles from a
+#   Laplace approximation to the posterior through a ladder of temperatures, and estimates
+#   log p(x*) on the way; R-hat here compares independent SMC runs.
+
+# %%
+import numpy as np
+import torch
+
+from ppl_ood.figures.common import new_figure
+from ppl_ood.figures.embed import pca
+from ppl_ood.inference.mcmc import mcmc_encoder_posterior
+from ppl_ood.inference.predictive import images_from_uint8
+from ppl_ood.inference.smc import smc_encoder_posterior, smc_r_hat
+from ppl_ood.models.io import load_vae
+from ppl_ood.tutorial import chapter
+from ppl_ood.workflow import read_rows
+
+tut = chapter("06_encoder_posterior")
+run = tut.run()
+vae = load_vae(run.checkpoint(0, "vae"))
+files, idx = run.eval_indices("test_dark_ceiling", 0)
+n_img = tut.pick(3, 2)
+x_star = images_from_uint8(read_rows(files, idx[:n_img])["images"])  # (n, 3, 36, 64)
+N = tut.pick(32, 8)
+
+# %%
+torch.manual_seed(0)
+with torch.no_grad():
+    q_loc, q_scale = vae.encode(x_star)  # (n, D)
+    iwae = -vae.nll(x_star, num_samples=tut.pick(100, 4))  # (n,) lower bound on log p(x*)
+smc_runs = [smc_encoder_posterior(vae, x_star, num_samples=N, seed=k) for k in range(3)]
+hmc = mcmc_encoder_posterior(vae, x_star, num_samples=N, num_chains=4,
+                             warmup_steps=tut.pick(40, 5), num_starts=1, seed=0)
+smc_rhat = smc_r_hat([r.samples for r in smc_runs]).numpy()
+smc_logp = torch.stack([r.log_evidence for r in smc_runs]).numpy()  # (3, n)
+for i in range(n_img):
+    tut.say(f"image {i}: IWAE bound {float(iwae[i]):.0f} nats; SMC log p(x*) "
+            f"{smc_logp[:, i].mean():.0f} (3 runs, spread {smc_logp[:, i].std():.1f}); "
+            f"R-hat: SMC runs {smc_rhat[i]:.3f}, HMC chains {float(hmc.r_hat[i]):.3f}; "
+            f"SMC {int(smc_runs[0].num_temperatures[i])} temperatures")
+tut.say(f"seconds per image: SMC {smc_runs[0].seconds_per_image:.1f}, "
+        f"HMC {hmc.seconds / n_img:.1f}")
+
+# %% [markdown]
+# ## Where the three put z
+#
+# The first two principal components of all draws of one image: q's draws, the SMC draws of
+# three runs and the draws of each HMC chain.
+
+# %%
+fig = new_figure(3.2 * n_img, 3.0, layout="constrained")
+for i in range(n_img):
+    q = (q_loc[i] + q_scale[i] * torch.randn(N, q_loc.shape[1])).numpy()
+    smc = torch.cat([r.samples[i] for r in smc_runs]).numpy()
+    chains = hmc.chains[:, :, i].numpy()  # (C, n, D)
+    emb = pca(np.concatenate([q, smc, chains.reshape(-1, chains.shape[-1])]))
+    pts = emb.points
+    ax = fig.add_subplot(1, n_img, i + 1)
+    ax.scatter(*pts[:N].T, s=6, label="q(z | x*)", color="grey")
+    ax.scatter(*pts[N : N + len(smc)].T, s=6, label="SMC", color="tab:green")
+    start = N + len(smc)
+    for c in range(chains.shape[0]):
+        seg = pts[start + c * chains.shape[1] : start + (c + 1) * chains.shape[1]]
+        ax.plot(*seg.T, ".", ms=3, label=f"HMC chain {c}")
+    ax.set_title(f"image {i}: R-hat SMC {smc_rhat[i]:.2f}, HMC {float(hmc.r_hat[i]):.2f}",
+                 fontsize=8)
+    ax.legend(fontsize=6)
+tut.show(fig, "latent_draws")
+
+# %% [markdown]
+# Read the R-hats plainly: a value above 1.05 means the runs (or chains) disagree about the
+# posterior, so the draws are not yet a sample from it. On these images, at this budget,
+# neither sampler passes (the R-hats above; the claim below checks it): a 32-dimensional
+# posterior of a VAE is hard to sample, and the latent picture shows HMC's chains each in
+# their own region. The SMC estimate of log p(x*) is far
+# above the IWAE bound computed with the amortized q: q misses the posterior's mass by
+# hundreds of nats. What a better p(z | x*) does to the crash predictions was measured in the
+# converged experiments (docs/results.md, the SMC tables): a little better than q on
+# unfamiliar inputs, not a cure.
+
+# %%
+gap = smc_logp.mean(0) - iwae.numpy()
+tut.claim("on every image SMC's log p(x*) is above the amortized IWAE bound",
+          bool((gap > 0).all()), gap_nats=gap)
+tut.claim("the three SMC runs agree on log p(x*) within 5 nats (sd) on every image",
+          bool((smc_logp.std(0) < 5).all()), spread=smc_logp.std(0))
+dist_q = (torch.cat([r.samples for r in smc_runs], 1).mean(1) - q_loc).norm(dim=-1)
+tut.say("distance from q's mean to the SMC posterior mean, prior units: "
+        + ", ".join(f"{float(d):.2f}" for d in dist_q))
+tut.claim("at this budget neither SMC nor HMC reaches R-hat < 1.05 on every image",
+          not (smc_rhat < 1.05).all() and not (hmc.r_hat.numpy() < 1.05).all(),
+          smc=smc_rhat, hmc=hmc.r_hat.numpy())

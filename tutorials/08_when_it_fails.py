@@ -1,0 +1,97 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 8. When it fails
+#
+# The method rests on one assumption (paper Sec. III-C, VI): that the VAE can map an
+# unfamiliar x* back to analogues x that keep *what matters for the task*, here where the walls
+# and boxes are. An unseen ceiling is such a case: the decoder repaints the ceiling and keeps
+# the walls. When the walls, the floor *and* the ceiling all change (`test_all`), the VAE has
+# nothing familiar to hold on to: its analogues look like training images (chapter 4's
+# reconstructions) but of other scenes, and the predictor reads those.
+#
+# The paper says as much in its discussion: the generative model must generalise at least as
+# well as the predictor for the method to help. This chapter measures what happens when it
+# does not.
+
+# %%
+import numpy as np
+
+from ppl_ood.evaluation.metrics import auroc, crashed_within_2s
+from ppl_ood.evaluation.rules import sweep
+from ppl_ood.evaluation.tables import averted_table, table_markdown
+from ppl_ood.experiment import Row
+from ppl_ood.figures import curves_figure
+from ppl_ood.task import CRASH_STEP_2S
+from ppl_ood.tutorial import chapter
+
+tut = chapter("08_when_it_fails")
+run = tut.run()
+cfg = run.cfg
+
+# %% [markdown]
+# ## Does the predicted crash probability still rank the crashes?
+#
+# AUROC of P(crash within 2 s) against what happened: 0.5 is chance, below 0.5 ranks crashes
+# *below* safe motions.
+
+# %%
+scores = {}
+for s in ("train", "test_dark_ceiling", "test_all"):
+    for fam in cfg.families:
+        for enc in ("none", "amortized"):
+            r = tut.predictions(s, fam, enc)
+            y = crashed_within_2s(r["collided"])
+            scores[(s, Row(fam, enc).label)] = auroc(r["mean_probs"][:, CRASH_STEP_2S], y)
+for s in ("train", "test_dark_ceiling", "test_all"):
+    tut.say(f"{s:>18}: AUROC " + ", ".join(
+        f"{k[1]} {v:.2f}" for k, v in scores.items() if k[0] == s))
+
+# %%
+curves = {}
+for fam in cfg.families:
+    for enc in ("none", "amortized"):
+        row, r = Row(fam, enc), tut.predictions("test_all", fam, enc)
+        rule = row.rule(cfg.family_options)
+        inputs = {"ttc_mean": r["ttc_mean"]} | ({"ttc_std": r["ttc_std"]}
+                                                if rule != "deterministic" else {})
+        curves[row.label] = sweep(rule, r["collided"], **inputs)
+n = tut.nll("test_all")
+curves["NLL"] = sweep("nll", n["collided"], nll=n["nll"])
+tut.show(curves_figure(curves, title="test_all: crashes averted"), "curves_test_all")
+table = averted_table(curves)
+print(table_markdown(table))
+band = {row["method"]: float(np.mean(row["averted"])) for row in table["rows"]}
+
+# %% [markdown]
+# Every predictor, with or without the VAE, now ranks the crashes worse than chance: the
+# unfamiliar textures do not just add noise, they flip what the net reads. The VAE does not
+# repair it, because its analogues do not keep the walls where they were. The task-unaware
+# NLL, which only says "this image is unlike the training images", is the best rule here:
+# when *everything* is unfamiliar, asking for help on novelty is the right call.
+#
+# The same failure, in a form closer to the paper's motivation, appears with unfamiliar
+# *obstacles* (the `obstacles` experiment: traffic cones, never seen in training, that the car
+# must avoid): the VAE decodes a near cone into familiar floor or box, and the rows with the VAE
+# avert fewer of the crashes the cones cause (docs/results.md, the `obstacles` sections; the
+# drive among cones in docs/drive.md). Chapter 6's sampled p(z | x*) does not remove it either:
+# the overconfidence lies in the generative model, not only in the amortized encoder.
+
+# %%
+tut.claim("on test_all every row ranks the 2-s crashes below chance (AUROC < 0.5)",
+          all(v < 0.5 for k, v in scores.items() if k[0] == "test_all"),
+          auroc={k[1]: v for k, v in scores.items() if k[0] == "test_all"})
+tut.claim("in the training environments every row ranks them well above chance (AUROC > 0.7)",
+          all(v > 0.7 for k, v in scores.items() if k[0] == "train"))
+tut.claim("on test_all NLL alone averts more crashes than every row, with or without the VAE",
+          all(band["NLL"] > v for k, v in band.items() if k != "NLL"), band=band)
