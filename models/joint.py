@@ -1,4 +1,4 @@
-r"""The joint generative graph of the paper at test time (Fig. 2b, eq. ``our_integral``) [III].
+r"""The joint generative graph of the paper at test time (Fig. 1b, eq. ``our_integral``) [III].
 
 One Pyro model over S Monte Carlo particles ("samples" plate) and B test images ("images" plate):
 

@@ -15,8 +15,8 @@
 #
 # A robot car sees one camera image x* (64 x 36 pixels, 3 colours) and is given a sequence of
 # 16 steering actions A (0.25 s each, so 4 s). It must predict, for every step t, the
-# probability that it has collided by then: a cumulative 16-step label y (paper Sec. III-A,
-# IV). The paper's first experiment (Sec. V-A) trains in three environments and tests in
+# probability that it has collided by then: a cumulative 16-step label y (paper Sec. II,
+# V). The paper's first experiment (Sec. V-A) trains in three environments and tests in
 # environments of the *same geometry* with unseen textures, so a test image differs from the
 # training images in how it looks, not in where the car can drive.
 #

@@ -13,7 +13,7 @@
 # %% [markdown]
 # # 3. Bayesian weights
 #
-# The prior remedy (paper Sec. II, III-B): put a distribution over the predictor's weights w,
+# The prior remedy (paper Sec. II, III-B, V): put a distribution over the predictor's weights w,
 # and read the spread of the predictions under p(w | data) as "I do not know". The paper
 # compares four ways to get that distribution: a point estimate (`deterministic`), the
 # bootstrap (an ensemble on resampled data), concrete dropout and Bayes by backprop (BBB).
@@ -101,7 +101,8 @@ for f in families:
 
 # %%
 tut.claim("the deterministic family's TTC std is 0 on every motion",
-          all(float(np.abs(v).max()) == 0.0 for v in stds["deterministic"].values()))
+          all(float(np.abs(v).max()) == 0.0 for v in stds["deterministic"].values()),
+          max_std=max(float(np.abs(v).max()) for v in stds["deterministic"].values()))
 tut.claim("the bootstrap's median TTC std is larger on test_all than in distribution",
           medians["bootstrap"]["test_all"] > medians["bootstrap"]["train"],
           bootstrap=medians["bootstrap"])

@@ -13,7 +13,7 @@
 # %% [markdown]
 # # 4. The VAE: z -> x*, z -> x
 #
-# The paper's idea (Sec. III-C): learn a generative model of the *training* images,
+# The paper's idea (Sec. III-A, III-C): learn a generative model of the *training* images,
 # a VAE with latents z ~ N(0, I) and a decoder p(x | z), so that an unfamiliar test image x*
 # can be explained by latents and then *decoded* into images x that look like training
 # images: in-distribution analogues of x*. The predictor only ever reads those analogues.
@@ -107,7 +107,8 @@ tut.claim("decoded dark-ceiling images have a ceiling closer to the training cei
 #
 # The run computed the NLL (IWAE, K importance samples) of every evaluated image. Unfamiliar
 # images are less likely under the VAE. But the NLL is task-unaware: it flags the dark
-# ceiling, which does not change where the walls are, as strongly as anything else.
+# ceiling too, a change that does not move a single wall (less strongly than the changed walls
+# and floor, the medians below).
 
 # %%
 nll = {s: tut.nll(s)["nll"] for s in run.cfg.eval_sets}

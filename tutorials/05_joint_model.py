@@ -13,7 +13,7 @@
 # %% [markdown]
 # # 5. The joint model and the posterior predictive
 #
-# The method in one graph (paper Sec. III, Fig. 2b): latents z ~ N(0, I) explain the observed
+# The method in one graph (paper Sec. III, Fig. 1b): latents z ~ N(0, I) explain the observed
 # test image x* through the decoder; the same z decode an analogue x; the predictor with
 # weights w reads x and the actions A and gives the collision labels y:
 #
@@ -64,7 +64,7 @@ for name, s in picks.items():
     r = read_rows(files, idx[:1])
     motion[name] = (images_from_uint8(r["images"]), torch.as_tensor(r["actions"]))
 
-torch.manual_seed(0)
+torch.manual_seed(1)  # other draws than posterior_predictive's (seed 0) below
 traces = {}
 with torch.no_grad():
     for name, (x_star, a) in motion.items():
@@ -81,7 +81,7 @@ tut.claim("the trace holds S latents z, S decoded images x and S probability cur
 
 fig = new_figure(8.0, 2.6, layout="constrained")
 for row, (name, (x_star, _)) in enumerate(motion.items()):
-    xs = traces[name].nodes["x"]["value"][:4, 0]  # (4, 3, 36, 64)
+    xs = traces[name].nodes["x"]["value"][:4, 0].clamp(0, 1)  # (4, 3, 36, 64), as read
     for col, img in enumerate([x_star[0], *xs]):
         ax = fig.add_subplot(2, 5, 5 * row + col + 1)
         ax.imshow(img.permute(1, 2, 0).numpy())
@@ -94,7 +94,7 @@ tut.show(fig, "x_star_and_analogues")
 #
 # Each particle's curve P(collided by t) gives one time to collision (TTC); S particles give
 # S TTC samples. The library call `posterior_predictive` does the same as the trace above,
-# in batches. The car's rule (Sec. III-D): ask for help when mean - beta * std of the TTC is
+# in batches. The car's rule (Sec. III-D, V): ask for help when mean - beta * std of the TTC is
 # below 2 s.
 
 # %%
@@ -114,9 +114,12 @@ for name, r in res.items():
 ttc_trace = {n: float(time_to_collision(t.nodes["probs"]["value"][:, 0]).mean())
              for n, t in traces.items()}
 ttc_lib = {n: float(r.ttc_mean[0]) for n, r in res.items()}
-tut.claim("the replayed trace and posterior_predictive agree on the mean TTC within 0.3 s "
-          "(independent Monte Carlo draws)",
-          all(abs(ttc_trace[n] - ttc_lib[n]) < 0.3 for n in res), trace=ttc_trace, library=ttc_lib)
+# Independent draws: they agree within Monte Carlo error, 4 standard errors of a mean of S.
+tol = {n: 4 * float(r.ttc_std[0]) / S**0.5 + 0.01 for n, r in res.items()}
+tut.claim("the replayed trace and posterior_predictive agree on the mean TTC within 4 Monte "
+          "Carlo standard errors (independent draws)",
+          all(abs(ttc_trace[n] - ttc_lib[n]) < tol[n] for n in res),
+          trace=ttc_trace, library=ttc_lib, tolerance=tol)
 
 # %% [markdown]
 # Even the deterministic family gets a spread once the VAE is in the graph: its one weight

@@ -15,8 +15,9 @@
 #
 # The method needs p(z | x*), the posterior over latents of the *test* image. The VAE's
 # encoder q(z | x*) is trained on training images only, so on an unfamiliar x* it is itself
-# out of distribution, the weak point the paper names (Sec. VI): "the encoder ... may be
-# overconfident", with sampling the posterior by MCMC as the suggested remedy.
+# out of distribution, the limitation the paper names (Sec. VI): "the VAE encoder network,
+# which itself may not be robust to out-of-distribution inputs", with Markov chain Monte Carlo
+# as the suggested remedy (also Sec. III-C).
 #
 # p(z | x*) ∝ N(z; 0, I) p(x* | z) can be sampled without the encoder. This chapter compares,
 # on a few images under the unseen dark ceiling:
@@ -95,13 +96,14 @@ tut.show(fig, "latent_draws")
 
 # %% [markdown]
 # Read the R-hats plainly: a value above 1.05 means the runs (or chains) disagree about the
-# posterior, so the draws are not yet a sample from it. On these images, at this budget,
-# neither sampler passes (the R-hats above; the claim below checks it): a 32-dimensional
+# posterior, so the draws are not yet a sample from it. With few draws even exact independent
+# draws give R-hats a little above 1, so the chapter also prints that floor. On these images,
+# at this budget, neither sampler reaches it (the claim below checks it): a 32-dimensional
 # posterior of a VAE is hard to sample, and the latent picture shows HMC's chains each in
-# their own region. The SMC estimate of log p(x*) is far
-# above the IWAE bound computed with the amortized q: q misses the posterior's mass by
-# hundreds of nats. What a better p(z | x*) does to the crash predictions was measured in the
-# converged experiments (docs/results.md, the SMC tables): a little better than q on
+# their own region. The SMC estimate of log p(x*) is far above the IWAE bound computed with
+# the amortized q (the gaps are printed below): q puts its draws far from where the
+# posterior's mass is. What a better p(z | x*) does to the crash predictions was measured in
+# the converged experiments (docs/results.md, the SMC tables): a little better than q on
 # unfamiliar inputs, not a cure.
 
 # %%
@@ -113,6 +115,12 @@ tut.claim("the three SMC runs agree on log p(x*) within 5 nats (sd) on every ima
 dist_q = (torch.cat([r.samples for r in smc_runs], 1).mean(1) - q_loc).norm(dim=-1)
 tut.say("distance from q's mean to the SMC posterior mean, prior units: "
         + ", ".join(f"{float(d):.2f}" for d in dist_q))
-tut.claim("at this budget neither SMC nor HMC reaches R-hat < 1.05 on every image",
-          not (smc_rhat < 1.05).all() and not (hmc.r_hat.numpy() < 1.05).all(),
-          smc=smc_rhat, hmc=hmc.r_hat.numpy())
+# The R-hat of exact, independent draws of the same shape (3 runs of N draws, the max over the
+# latent dims): the floor of what the samplers could show here.
+iid = smc_r_hat([torch.randn(n_img, N, q_loc.shape[1]) for _ in range(3)]).numpy()
+tut.say("R-hat of independent Gaussian draws of the same shape: "
+        + ", ".join(f"{v:.3f}" for v in iid))
+tut.claim("at this budget SMC and HMC both stay above the R-hat of independent draws of the "
+          "same shape on every image (neither has mixed)",
+          bool((smc_rhat > iid).all() and (hmc.r_hat.numpy() > iid).all()),
+          smc=smc_rhat, hmc=hmc.r_hat.numpy(), independent=iid)

@@ -13,16 +13,16 @@
 # %% [markdown]
 # # 7. Risk-averse thresholding
 #
-# The car turns the TTC distribution into a decision (paper Sec. III-D): ask for help when
+# The car turns the TTC distribution into a decision (paper Sec. III-D, V): ask for help when
 #
 #     mean(TTC) - beta * std(TTC) < 2 s.
 #
 # beta sets how much the car fears what it does not know: beta = 0 trusts the mean, a large
 # beta stops wherever the predictions disagree. Sweeping beta trades *autonomy* (the share of
 # motions the car drives on) against *crashes averted* (the share of the motions that crash
-# within 2 s on which it stopped). The paper's Fig. 4 and Table I report crashes averted at
-# 50-90 % autonomy; the deterministic baseline, which has no std, sweeps mean - beta < 2 s;
-# the NLL baseline stops when the VAE's NLL of x* is above a threshold.
+# within 2 s on which it stopped). The paper's Fig. 4 draws that trade-off; its Table I
+# reports crashes averted at 50-90 % autonomy. The deterministic baseline, which has no std,
+# sweeps mean - beta < 2 s; the NLL baseline stops when the VAE's NLL of x* is above a threshold.
 
 # %%
 import numpy as np
@@ -86,10 +86,11 @@ for s in ("test_dark_ceiling", TRAIN_SET):
 # %% [markdown]
 # Under the unseen ceiling (a change that does not move a single wall) the predictors read
 # the dark ceiling as a different scene; their decoded analogues have a familiar ceiling, so
-# with the VAE every family stops on more of the crashes at the same autonomy. The NLL alone
-# flags every image as novel and averts the fewest. In the training environments the methods
-# are alike. These are the paper's findings (Sec. V-A) at the tutorial's scale, one seed;
-# trained to convergence the gain under the ceiling vanishes (docs/results.md, `converged`).
+# with the VAE every family stops on more of the crashes, on the mean over 50-90 % autonomy.
+# The NLL alone averts fewer than any predictor, with or without the VAE. In the training
+# environments the predictors are alike. These are the paper's findings (Sec. V-A) at the
+# tutorial's scale, one seed; trained to convergence the gain under the ceiling vanishes
+# (docs/results.md, `converged`).
 
 # %%
 dark = band["test_dark_ceiling"]
@@ -98,9 +99,8 @@ tut.say("mean over 50-90 % autonomy under the dark ceiling, + VAE minus without:
         + ", ".join(f"{f} {g:+.1f}" for f, g in gains.items()) + " points")
 tut.claim("under the dark ceiling every family averts more crashes with the VAE (50-90 %)",
           all(g > 0 for g in gains.values()), gains=gains)
-tut.claim("under the dark ceiling NLL alone averts fewer crashes than every family + VAE",
-          all(dark["NLL"] < dark[Row(f, "amortized").label] for f in cfg.families),
-          nll=dark["NLL"])
+tut.claim("under the dark ceiling NLL alone averts fewer crashes than every row, with or without "
+          "the VAE", all(dark["NLL"] < v for k, v in dark.items() if k != "NLL"), band=dark)
 train = [v for k, v in band[TRAIN_SET].items() if k != "NLL"]
 tut.claim("in the training environments every family, with or without the VAE, is within "
           "5 points of the others", max(train) - min(train) < 5, spread=max(train) - min(train))

@@ -13,16 +13,19 @@
 # %% [markdown]
 # # 8. When it fails
 #
-# The method rests on one assumption (paper Sec. III-C, VI): that the VAE can map an
-# unfamiliar x* back to analogues x that keep *what matters for the task*, here where the walls
-# and boxes are. An unseen ceiling is such a case: the decoder repaints the ceiling and keeps
-# the walls. When the walls, the floor *and* the ceiling all change (`test_all`), the VAE has
-# nothing familiar to hold on to: its analogues look like training images (chapter 4's
-# reconstructions) but of other scenes, and the predictor reads those.
+# The method rests on one assumption (paper Sec. III-A): that training and test images share
+# the same underlying factors of variation z ("the position of the road and locations of
+# obstacles"), so that the VAE maps an unfamiliar x* back to analogues x that keep *what
+# matters for the task*, here where the walls and boxes are. An unseen ceiling is such a case:
+# the decoder repaints the ceiling (chapter 4 measures it). When the walls, the floor *and* the
+# ceiling all change (`test_all`), the VAE has nothing familiar to hold on to: its analogues
+# still look like training images (chapter 4's reconstructions), and the predictor reads
+# those.
 #
-# The paper says as much in its discussion: the generative model must generalise at least as
-# well as the predictor for the method to help. This chapter measures what happens when it
-# does not.
+# The paper says what should happen then: "some out-of-distribution inputs may not have any
+# in-distribution analogue that would be meaningful"; for a completely unfamiliar input the
+# distribution over analogues "should be broad, resulting in highly uncertain predictions"
+# (Sec. III-A). This chapter measures whether it is.
 
 # %%
 import numpy as np
@@ -76,7 +79,9 @@ band = {row["method"]: float(np.mean(row["averted"])) for row in table["rows"]}
 # %% [markdown]
 # Every predictor, with or without the VAE, now ranks the crashes worse than chance: the
 # unfamiliar textures do not just add noise, they flip what the net reads. The VAE does not
-# repair it, because its analogues do not keep the walls where they were. The task-unaware
+# repair it: its analogues look familiar (chapter 4) but, we read from the figures, not of the
+# scene in front of the car, and their spread, though larger than in the training
+# environments, is not enough for the rule to stop on the crashes. The task-unaware
 # NLL, which only says "this image is unlike the training images", is the best rule here:
 # when *everything* is unfamiliar, asking for help on novelty is the right call.
 #
@@ -84,14 +89,23 @@ band = {row["method"]: float(np.mean(row["averted"])) for row in table["rows"]}
 # *obstacles* (the `obstacles` experiment: traffic cones, never seen in training, that the car
 # must avoid): the VAE decodes a near cone into familiar floor or box, and the rows with the VAE
 # avert fewer of the crashes the cones cause (docs/results.md, the `obstacles` sections; the
-# drive among cones in docs/drive.md). Chapter 6's sampled p(z | x*) does not remove it either:
-# the overconfidence lies in the generative model, not only in the amortized encoder.
+# drive among cones in docs/drive.md). A sampled p(z | x*) (chapter 6's SMC) does not remove
+# it either in the converged runs (docs/results.md, the SMC tables): the overconfidence lies in
+# the generative model, not only in the amortized encoder.
 
 # %%
 tut.claim("on test_all every row ranks the 2-s crashes below chance (AUROC < 0.5)",
           all(v < 0.5 for k, v in scores.items() if k[0] == "test_all"),
           auroc={k[1]: v for k, v in scores.items() if k[0] == "test_all"})
 tut.claim("in the training environments every row ranks them well above chance (AUROC > 0.7)",
-          all(v > 0.7 for k, v in scores.items() if k[0] == "train"))
+          all(v > 0.7 for k, v in scores.items() if k[0] == "train"),
+          auroc={k[1]: v for k, v in scores.items() if k[0] == "train"})
+spread = {}
+for f in cfg.families:
+    std = {s: tut.predictions(s, f, "amortized")["ttc_std"] for s in ("train", "test_all")}
+    spread[Row(f, "amortized").label] = {s: float(np.median(v)) for s, v in std.items()}
+tut.claim("with the VAE every family's median TTC std is larger on test_all than in the training "
+          "environments (broader, as Sec. III-A says it should be)",
+          all(v["test_all"] > v["train"] for v in spread.values()), median_std=spread)
 tut.claim("on test_all NLL alone averts more crashes than every row, with or without the VAE",
           all(band["NLL"] > v for k, v in band.items() if k != "NLL"), band=band)

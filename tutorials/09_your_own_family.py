@@ -17,7 +17,8 @@
 # decision rules) is a class registered by name; the name then works wherever a built-in one
 # does: the command line, experiment TOML files, checkpoints. Here, in under 40 lines, a new
 # family: the MAP weights with multiplicative Gaussian noise, w = w_MAP * (1 + sigma * eps), a
-# crude posterior in the spirit of Gaussian dropout (Sec. II's "approximate Bayesian" methods).
+# crude posterior in the spirit of Gaussian dropout (one more approximation of the weight
+# integral of Sec. II).
 # It trains exactly like the deterministic family (its guide is the same point mass); only the
 # draws at prediction time differ.
 
@@ -66,9 +67,12 @@ class NoisyMAP(DeterministicFamily):
 lines = len(source_of(NoisyMAP).splitlines())  # inspect.getsource, also in a notebook
 tut.say(f"the family is {lines} lines")
 tut.claim("the family is under 40 lines", lines < 40, lines=lines)
-report = check_family("noisy_map", sigma=0.2)  # shapes, seeds, one SVI step, save and load
-tut.claim("it passes the contract kit (ppl_ood.testing.check_family)",
-          report["name"] == "noisy_map" and report["stochastic"], report=report)
+try:  # shapes, seeds, one SVI step, save and load by name; a failed check raises
+    report, failure = check_family("noisy_map", sigma=0.2), None
+except AssertionError as e:
+    report, failure = {}, str(e)
+tut.claim("it passes the contract kit (ppl_ood.testing.check_family)", failure is None,
+          report=report, failure=failure)
 
 # %% [markdown]
 # ## Train it and run it

@@ -15,8 +15,8 @@
 #
 # Each exercise states a question; the cell after it is one solution, run on the tutorial's
 # cached models. Try your own before reading it. They revisit the time to collision and the
-# rule (paper Sec. III-D), the decoding of analogues (Sec. III-C), Bayes by backprop (Sec. II)
-# and unfamiliar obstacles (Sec. V-B).
+# rule (paper Sec. III-D), the decoding of analogues (Sec. III-C), Bayes by backprop (one of
+# the weight posteriors of Sec. V) and unfamiliar obstacles (Sec. V-B).
 
 # %%
 import numpy as np
@@ -66,9 +66,9 @@ ttc = {m: predict_motions(vae, boot, x_dark, a_dark, num_samples=S, ttc=m, seed=
 for m, p in ttc.items():
     tut.say(f"ttc={m:>9}: median TTC std {np.median(p.ttc_std):.3f} s, crashes averted "
             f"(50-90 %) {averted(p, dark['collided']):.1f} %")
-tut.claim("the sampled TTC spreads more than the expected TTC (it adds the coin flip of each "
-          "curve to the spread)",
-          np.median(ttc["sampled"].ttc_std) > np.median(ttc["expected"].ttc_std),
+tut.claim("the sampled TTC spreads most (it adds the coin flip of each curve to the spread)",
+          np.median(ttc["sampled"].ttc_std) > max(np.median(ttc["expected"].ttc_std),
+                                                  np.median(ttc["threshold"].ttc_std)),
           medians={m: float(np.median(p.ttc_std)) for m, p in ttc.items()})
 
 # %% [markdown]
@@ -89,28 +89,32 @@ tut.claim("mean decoding leaves a spread (from z alone) on the dark-ceiling moti
           medians={d: float(np.median(p.ttc_std)) for d, p in dec.items()})
 
 # %% [markdown]
-# ## Exercise 3: a tempered BBB
+# ## Exercise 3: a wider and a tempered BBB
 #
 # The tutorial's BBB has almost no spread (chapter 3): its posterior scales start at 1e-3 and
-# a few epochs do not widen them. Train BBB with a wider start (`init_scale`) and a KL weight
-# (temperature) of your choice, and compare its TTC std with the tutorial's BBB.
+# a few epochs do not widen them. Train BBB with a wider start (`init_scale`), once with the
+# KL term at full weight and once tempered (`kl_weight` below 1: the data count more than the
+# prior), and compare their TTC std with the tutorial's BBB.
 
 # %%
-bbb = build_model("bbb", seed=0, options={"init_scale": 0.05, "kl_weight": 1.0})
 cfg = TrainConfig(epochs=tut.pick(3, 1), batch_size=64, seed=0, progress=False)
-train_from_files(bbb, run.train_files(), tut.root / "bbb_tempered", cfg,
-                 val_fraction=run.cfg.val_fraction, restart_on_mismatch=True)
+variants = {}
+for name, kl in (("bbb, init_scale 0.05", 1.0), ("bbb, init_scale 0.05, kl_weight 0.1", 0.1)):
+    variants[name] = build_model("bbb", seed=0, options={"init_scale": 0.05, "kl_weight": kl})
+    train_from_files(variants[name], run.train_files(), tut.root / f"bbb_kl{kl:g}", cfg,
+                     val_fraction=run.cfg.val_fraction, restart_on_mismatch=True)
 bbb_run = load_family(run.checkpoint(0, "bbb"))
 files, idx = run.eval_indices(TRAIN_SET, 0)
 held = read_rows(files, idx[: tut.pick(150, 12)])
 x_held, a_held = images_from_uint8(held["images"]), torch.as_tensor(held["actions"])
 med = {name: float(np.median(predict_motions(None, f, x_held, a_held, encoder="none",
                                              num_samples=S, seed=0).ttc_std))
-       for name, f in (("bbb (tutorial)", bbb_run), ("bbb, init_scale 0.05", bbb))}
+       for name, f in {"bbb (tutorial)": bbb_run, **variants}.items()}
 tut.say("median TTC std without the VAE, held-out training motions: "
         + ", ".join(f"{k} {v:.3f} s" for k, v in med.items()))
-tut.claim("the wider BBB posterior gives a larger TTC std", med["bbb, init_scale 0.05"]
-          > med["bbb (tutorial)"], medians=med)
+tut.claim("both wider BBB posteriors give a larger TTC std than the tutorial's BBB",
+          all(v > med["bbb (tutorial)"] for k, v in med.items() if k != "bbb (tutorial)"),
+          medians=med)
 
 # %% [markdown]
 # ## Exercise 4: your own scenario, with cones
