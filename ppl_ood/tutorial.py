@@ -201,7 +201,11 @@ class Tutorial:
         """Save ``fig`` under the chapter's figure folder; show it inline in a notebook."""
         from ppl_ood.figures.common import save_figure
 
-        path = save_figure(fig, self.figure_path(name))
+        return self.show_file(save_figure(fig, self.figure_path(name)))
+
+    def show_file(self, path: str | Path) -> Path:
+        """Show a PNG already written (inline in a notebook; its path otherwise)."""
+        path = Path(path)
         if "ipykernel" in sys.modules:  # a notebook (make notebooks): show the saved image
             from IPython.display import Image, display
 

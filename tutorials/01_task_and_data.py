@@ -26,6 +26,7 @@
 # %%
 import numpy as np
 
+from ppl_ood.data.figures import plot_grid
 from ppl_ood.data.storage import crash_shares, read_motions
 from ppl_ood.figures.common import new_figure
 from ppl_ood.task import CRASH_STEP_2S, DT, HORIZON
@@ -53,6 +54,14 @@ for k, env in enumerate(envs):
     ax.set_title(env, fontsize=8)
     ax.axis("off")
 tut.show(fig, "environments")
+
+# %% [markdown]
+# A grid of start images per environment (a training one and the one with everything
+# changed), each titled with the step of its first collision, red when within 2 s:
+
+# %%
+for env in (cfg.train_envs[0], "test_all"):
+    tut.show_file(plot_grid(run.data_file(env), tut.figure_path(f"grid_{env}"), rows=2, cols=6))
 
 # %% [markdown]
 # ## One motion's labels
