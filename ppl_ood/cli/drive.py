@@ -55,7 +55,7 @@ def _drive(args: argparse.Namespace) -> int:
     from ppl_ood.atomic import write_json_atomic
     from ppl_ood.closed_loop import risk_averse_drive
     from ppl_ood.figures import save_figure
-    from ppl_ood.figures.closed_loop import drive_animation, drive_frame
+    from ppl_ood.figures.closed_loop import DriveFrames, drive_animation, drive_frame
     from ppl_ood.inference.encoders import get_encoder
     from ppl_ood.lock import output_lock
     from ppl_ood.models.io import load_family, load_vae
@@ -108,12 +108,11 @@ def _drive(args: argparse.Namespace) -> int:
                         samples=args.samples, seed=args.seed, progress=not args.no_progress,
                     )  # fmt: skip
                     title = f"{args.scenario}/{env}, {fam.family_name}, encoder {enc}"
-                    arrays = (rec.poses, rec.images, rec.ttc, rec.events, top, extent)
-                    drive_animation(args.out / f"{stem}.gif", *arrays, beta=args.beta,
-                                    threshold=args.threshold, title=title, every=args.every,
+                    frames = DriveFrames(rec.poses, rec.images, rec.ttc, rec.events, top, extent,
+                                         args.beta, args.threshold, title)  # fmt: skip
+                    drive_animation(frames, args.out / f"{stem}.gif", every=args.every,
                                     progress=not args.no_progress)  # fmt: skip
-                    last = drive_frame(len(rec.poses) - 1, *arrays, beta=args.beta,
-                                       threshold=args.threshold, title=title)  # fmt: skip
+                    last = drive_frame(frames, len(rec.poses) - 1)
                     save_figure(last, args.out / f"{stem}.png")
                     drives.append(rec.summary.to_dict() | {"settings": settings,
                                                            "animation": f"{stem}.gif"})

@@ -22,7 +22,7 @@ function                               paper
 =====================================  ==========================================================
 """
 
-from ppl_ood.figures.closed_loop import drive_animation, drive_frame
+from ppl_ood.figures.closed_loop import DriveFrames, drive_animation, drive_frame
 from ppl_ood.figures.common import DPI, FAMILY_COLOURS, NLL_COLOUR, save_figure
 from ppl_ood.figures.curves import CurveAxis, curves_figure, family_key
 from ppl_ood.figures.drives import Drive, drive_uncertainty_figure, drive_uncertainty_panels
@@ -36,6 +36,7 @@ __all__ = [
     "NLL_COLOUR",
     "CurveAxis",
     "Drive",
+    "DriveFrames",
     "NLLUnit",
     "curve_fan_figure",
     "curves_figure",

@@ -9,6 +9,7 @@ written as an animated GIF with Pillow (matplotlib's own image dependency).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,30 +17,44 @@ import numpy as np
 from ppl_ood.atomic import atomic_path
 from ppl_ood.figures.common import new_figure
 
-__all__ = ["drive_frame", "drive_animation"]
+__all__ = ["DriveFrames", "drive_frame", "drive_animation"]
 
 #: Event codes (as in :mod:`ppl_ood.closed_loop`).
 _INTERVENE, _CRASH = 1, 2
 
 
-def drive_frame(
-    t: int,
-    poses: np.ndarray,
-    images: np.ndarray,
-    ttc: np.ndarray,
-    events: np.ndarray,
-    top_down: np.ndarray,
-    extent: tuple[float, float, float, float],
-    beta: float = 1.0,
-    threshold: float = 2.0,
-    title: str = "",
-    std_max: float | None = None,
-):
+@dataclass(frozen=True)
+class DriveFrames:
+    """What the frames of one drive show.
+
+    Attributes:
+        poses: (T, 3) poses per decision (those of :class:`~ppl_ood.closed_loop.ClosedLoopDrive`).
+        images: (T, 36, 64, 3) camera images.
+        ttc: (T, S) the chosen plan's time-to-collision samples.
+        events: (T,) event codes (0 drive, 1 ask for help, 2 crash).
+        top_down: (H, W, 3) plan view; extent: its ``(x0, x1, y0, y1)`` in metres.
+        beta, threshold: The rule mean - beta * std < threshold (s) marked on the histogram.
+        title: Figure title.
+    """
+
+    poses: np.ndarray
+    images: np.ndarray
+    ttc: np.ndarray
+    events: np.ndarray
+    top_down: np.ndarray
+    extent: tuple[float, float, float, float]
+    beta: float = 1.0
+    threshold: float = 2.0
+    title: str = ""
+
+
+def drive_frame(d: DriveFrames, t: int, std_max: float | None = None):
     """The figure of decision ``t`` (see the module docstring).
 
-    The arrays are those of :class:`~ppl_ood.closed_loop.ClosedLoopDrive`.
+    ``std_max``: the top of the colour scale (default this drive's largest TTC std).
     """
-    ttc = np.asarray(ttc, dtype=np.float64)  # (T, S)
+    poses, images, events, beta, threshold = d.poses, d.images, d.events, d.beta, d.threshold
+    ttc = np.asarray(d.ttc, dtype=np.float64)  # (T, S)
     if not 0 <= t < len(poses):
         raise ValueError(f"t: expected 0 <= t < {len(poses)}, got {t}")
     std = ttc.std(1)  # (T,)
@@ -50,7 +65,7 @@ def drive_frame(
     axes[0].set_title(f"camera, decision {t}")
     axes[0].axis("off")
     ax = axes[1]
-    ax.imshow(top_down, extent=extent)
+    ax.imshow(d.top_down, extent=d.extent)
     drove = events[: t + 1] == 0
     sc = ax.scatter(poses[: t + 1, 0][drove], poses[: t + 1, 1][drove], c=std[: t + 1][drove],
                     s=6, cmap="viridis", vmin=0.0, vmax=vmax)  # fmt: skip
@@ -72,23 +87,15 @@ def drive_frame(
     ax.set_title(f"time to collision: {what}")
     ax.set_xlabel("s")
     ax.legend(fontsize=6, loc="upper left")
-    if title:
-        fig.suptitle(title, fontsize=9)
+    if d.title:
+        fig.suptitle(d.title, fontsize=9)
     fig.tight_layout()
     return fig
 
 
 def drive_animation(
+    d: DriveFrames,
     path: str | Path,
-    poses: np.ndarray,
-    images: np.ndarray,
-    ttc: np.ndarray,
-    events: np.ndarray,
-    top_down: np.ndarray,
-    extent: tuple[float, float, float, float],
-    beta: float = 1.0,
-    threshold: float = 2.0,
-    title: str = "",
     every: int = 1,
     frame_ms: int = 150,
     progress: bool = False,
@@ -103,13 +110,12 @@ def drive_animation(
 
     if every < 1:
         raise ValueError(f"every: expected an integer >= 1, got {every!r}")
-    n = len(poses)
+    n = len(d.poses)
     ticks = sorted({*range(0, n, every), n - 1})
-    vmax = float(max(np.asarray(ttc).std(1).max(), 1e-6))
+    vmax = float(max(np.asarray(d.ttc).std(1).max(), 1e-6))
     frames = []
     for t in tqdm(ticks, desc="animation", disable=not progress):
-        fig = drive_frame(t, poses, images, ttc, events, top_down, extent, beta, threshold,
-                          title, std_max=vmax)  # fmt: skip
+        fig = drive_frame(d, t, std_max=vmax)
         fig.canvas.draw()
         rgba = np.asarray(fig.canvas.buffer_rgba())
         frames.append(Image.fromarray(rgba[..., :3].copy()))
