@@ -32,6 +32,7 @@ import os
 import runpy
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -124,6 +125,12 @@ class Tutorial:
 
         return load_experiment(EXPERIMENT, PRESET, None if self.full else TINY)
 
+    def _run_folder(self):
+        """The :class:`ppl_ood.experiment.Run` of this scale's cache (no stage run)."""
+        from ppl_ood.experiment import Run
+
+        return Run(self.config(), self.root / EXPERIMENT, workers=2, progress=True)
+
     def run(self):
         """The tutorial's run folder, generated, trained and predicted (cached; resumes).
 
@@ -137,9 +144,7 @@ class Tutorial:
             return self._run
         import subprocess
 
-        from ppl_ood.experiment import Run
-
-        run = Run(self.config(), self.root / EXPERIMENT, workers=2, progress=True)
+        run = self._run_folder()
         if not _prepared(run):
             cmd = [sys.executable, "-m", "ppl_ood.tutorial", "--prepare", "--scale", self.scale,
                    "--dir", str(self.root)]  # fmt: skip
@@ -165,6 +170,26 @@ class Tutorial:
         from ppl_ood.experiment.tasks import read_result
 
         return read_result(self.run().prediction(0, eval_set, NLL_ROW))
+
+    def curves(self, eval_set: str) -> dict:
+        """Label -> crashes-averted curve of every row of the run and of NLL on ``eval_set``.
+
+        Each row's rule is the experiment's (:func:`~ppl_ood.experiment.evaluate.row_rules`:
+        ``uncertainty``, mean - beta * std < 2 s, for a stochastic family or encoder;
+        ``deterministic``, mean - beta < 2 s, otherwise; ``nll`` for the NLL row), swept over
+        all its thresholds by :func:`~ppl_ood.experiment.evaluate.row_curve`.
+        """
+        from ppl_ood.experiment.evaluate import row_curve, row_rules
+        from ppl_ood.experiment.layout import NLL_ROW, display_name
+        from ppl_ood.experiment.tasks import read_result
+
+        run = self.run()
+        rules, rows = row_rules(run), run.row_map()
+        return {
+            display_name(key, rows): row_curve(key, read_result(run.prediction(0, eval_set, key)),
+                                               rules)
+            for key in [*(row.key for row in run.rows()), NLL_ROW]
+        }  # fmt: skip
 
     def say(self, text: str) -> None:
         """Print prose that quotes numbers computed by the run."""
@@ -274,11 +299,10 @@ def prepare(scale: str = "full", root: str | Path | None = None) -> Path:
     Returns:
         The run folder.
     """
-    from ppl_ood.experiment import Run
     from ppl_ood.lock import output_lock
 
     tut = Tutorial("prepare", scale, Path(root) if root is not None else default_root(scale))
-    run = Run(tut.config(), tut.root / EXPERIMENT, workers=2, progress=True)
+    run = tut._run_folder()
     with output_lock(run.root, "--dir", "the tutorial"):
         run.write_config()
         run.data()
@@ -289,6 +313,21 @@ def prepare(scale: str = "full", root: str | Path | None = None) -> Path:
 
 
 _CURRENT: dict[str, Tutorial] = {}
+
+
+@contextmanager
+def _environment(**values: str):
+    """Set environment variables for the block, then restore them."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _scale_from_env() -> str:
@@ -373,8 +412,6 @@ def run_chapters(
             raise ValueError(f"only (--only): no chapter {unknown}; chapters: {list(CHAPTERS)}")
         files = [f for f in files if any(f.stem.startswith(o) for o in only)]
     root = Path(root) if root is not None else default_root(scale)
-    old = {ENV_SCALE: os.environ.get(ENV_SCALE), ENV_DIR: os.environ.get(ENV_DIR)}
-    os.environ[ENV_SCALE], os.environ[ENV_DIR] = scale, str(root)
     record_path = root / "tutorial.json"
     record: dict = {"scale": scale, "chapters": {}}
     if record_path.is_file():
@@ -385,7 +422,7 @@ def run_chapters(
         except (OSError, json.JSONDecodeError):
             pass  # a damaged record is rewritten
     t_all = time.perf_counter()
-    try:
+    with _environment(**{ENV_SCALE: scale, ENV_DIR: str(root)}):
         for path in files:
             print(f"\n=== {path.stem} ===", flush=True)
             _CURRENT.pop("last", None)
@@ -408,12 +445,6 @@ def run_chapters(
             print(f"=== {path.stem}: {seconds:.1f} s ===", flush=True)
             if failed is not None:
                 raise failed
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
     return record
 
 
@@ -451,23 +482,16 @@ def notebooks(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    for path in chapter_files(folder):
-        nb = jupytext.read(path)
-        if execute:
-            print(f"running {path.stem} ...", flush=True)
-            env_scale = os.environ.get(ENV_SCALE)
-            os.environ[ENV_SCALE] = "full"
-            try:
+    with _environment(**{ENV_SCALE: "full"}):  # the kernels inherit it
+        for path in chapter_files(folder):
+            nb = jupytext.read(path)
+            if execute:
+                print(f"running {path.stem} ...", flush=True)
                 NotebookClient(nb, timeout=timeout, kernel_name="python3",
                                resources={"metadata": {"path": str(Path.cwd())}}).execute()
-            finally:
-                if env_scale is None:
-                    os.environ.pop(ENV_SCALE, None)
-                else:
-                    os.environ[ENV_SCALE] = env_scale
-        target = out / f"{path.stem}.ipynb"
-        write_text_atomic(target, jupytext.writes(nb, fmt="ipynb"))
-        written.append(target)
+            target = out / f"{path.stem}.ipynb"
+            write_text_atomic(target, jupytext.writes(nb, fmt="ipynb"))
+            written.append(target)
     return written
 
 

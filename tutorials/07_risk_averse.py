@@ -25,13 +25,14 @@
 # sweeps mean - beta < 2 s; the NLL baseline stops when the VAE's NLL of x* is above a threshold.
 
 # %%
+import inspect
+
 import numpy as np
 
-from ppl_ood.evaluation.rules import sweep
 from ppl_ood.evaluation.tables import averted_table, table_markdown
 from ppl_ood.experiment import TRAIN_SET, Row
 from ppl_ood.figures import curves_figure, rule_scatter_figure
-from ppl_ood.tutorial import chapter
+from ppl_ood.tutorial import Tutorial, chapter
 
 tut = chapter("07_risk_averse")
 run = tut.run()
@@ -58,26 +59,15 @@ for s, (m, sd) in groups.items():
 # ## Crashes averted, with and without the VAE
 
 
+#
+# Each row's rule sweeps all its thresholds (`ppl_ood.evaluation.rules.sweep`); the curves
+# below are those the experiment's own tables are made of:
+
 # %%
-def curves_of(eval_set):
-    """Method label -> crashes-averted curve of every row of the run on ``eval_set``."""
-    out = {}
-    for fam in cfg.families:
-        for enc in ("none", "amortized"):
-            row, r = Row(fam, enc), tut.predictions(eval_set, fam, enc)
-            rule = row.rule(cfg.family_options)
-            inputs = {"ttc_mean": r["ttc_mean"], "ttc_std": r["ttc_std"]}
-            if rule == "deterministic":
-                inputs.pop("ttc_std")
-            out[row.label] = sweep(rule, r["collided"], **inputs)
-    n = tut.nll(eval_set)
-    out["NLL"] = sweep("nll", n["collided"], nll=n["nll"])
-    return out
-
-
+print(inspect.getsource(Tutorial.curves))
 band = {}
 for s in ("test_dark_ceiling", TRAIN_SET):
-    curves = curves_of(s)
+    curves = tut.curves(s)
     tut.show(curves_figure(curves, title=f"{s}: crashes averted"), f"curves_{s}")
     table = averted_table(curves)
     print(f"\n{s}\n" + table_markdown(table))

@@ -31,7 +31,6 @@
 import numpy as np
 
 from ppl_ood.evaluation.metrics import auroc, crashed_within_2s
-from ppl_ood.evaluation.rules import sweep
 from ppl_ood.evaluation.tables import averted_table, table_markdown
 from ppl_ood.experiment import Row
 from ppl_ood.figures import curves_figure
@@ -61,16 +60,7 @@ for s in ("train", "test_dark_ceiling", "test_all"):
         f"{k[1]} {v:.2f}" for k, v in scores.items() if k[0] == s))
 
 # %%
-curves = {}
-for fam in cfg.families:
-    for enc in ("none", "amortized"):
-        row, r = Row(fam, enc), tut.predictions("test_all", fam, enc)
-        rule = row.rule(cfg.family_options)
-        inputs = {"ttc_mean": r["ttc_mean"]} | ({"ttc_std": r["ttc_std"]}
-                                                if rule != "deterministic" else {})
-        curves[row.label] = sweep(rule, r["collided"], **inputs)
-n = tut.nll("test_all")
-curves["NLL"] = sweep("nll", n["collided"], nll=n["nll"])
+curves = tut.curves("test_all")  # every row's rule swept, as in chapter 7
 tut.show(curves_figure(curves, title="test_all: crashes averted"), "curves_test_all")
 table = averted_table(curves)
 print(table_markdown(table))

@@ -49,7 +49,14 @@ def row_rules(run: Run) -> dict[str, str]:
     return out | {NLL_ROW: "nll"}
 
 
-def _curve(row: str, r: dict, rules: dict[str, str]) -> Curve:
+def row_curve(row: str, r: dict, rules: dict[str, str]) -> Curve:
+    """The crashes-averted curve of row key ``row`` from its predictions ``r`` (its rule's sweep).
+
+    Args:
+        row: A row key (``bbb+vae``, ``nll``, ...).
+        r: The row's stored arrays (:func:`~ppl_ood.experiment.tasks.read_result`).
+        rules: Row key -> rule name (:func:`row_rules`).
+    """
     rule = get_rule(rules[row])
     return rule.sweep(r["collided"], **{k: r[k] for k in rule.consumes})
 
@@ -119,7 +126,7 @@ def _curve_of(
 ) -> Curve | None:
     """The curve of a row from the loaded files (``deterministic+nll`` from two of them)."""
     if row != DET_NLL:
-        return _curve(row, rows[row], rules) if row in rows else None
+        return row_curve(row, rows[row], rules) if row in rows else None
     if betas is None or "deterministic" not in rows or NLL_ROW not in rows:
         return None
     d, n = _aligned(rows["deterministic"], rows[NLL_ROW])
