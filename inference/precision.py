@@ -8,12 +8,21 @@ and every validation pass stay in fp32 (so early stopping compares like with lik
 are returned as fp32. Measured on this project's CPU (AMX-BF16, one thread, batch 64): a VAE SVI
 step 1.82x faster, the families 1.04-1.08x, the ELBO of one step within 1.3e-4 relative
 (``scripts/bench_models.py --part svi``); whole runs are compared in ``docs/models.md``.
+
+``auto`` is bf16 only where the hardware does bf16 arithmetic natively (a CPU with AMX-BF16 or
+AVX512-BF16, :func:`native_bf16`; a CUDA GPU that supports it) and fp32 elsewhere, so that no
+machine gets slower: on a CPU without those units bf16 is emulated and several times slower
+than fp32. Training under ``auto`` is fp32 everywhere (a whole VAE training run under bf16
+diverged; docs/models.md). :func:`resolve_precision` turns ``auto`` into what it means here;
+every record stores that, never ``auto``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 from enum import Enum
+from pathlib import Path
 
 from ppl_ood.config import choose
 
@@ -28,6 +37,60 @@ class Precision(str, Enum):
     """``torch.autocast`` with bfloat16: faster convolutions and matmuls where the CPU has
     bf16 units (AMX, AVX512-BF16) or on a GPU; parameters and losses stay fp32."""
 
+    AUTO = "auto"
+    """bf16 prediction where the hardware has native bf16 (:func:`native_bf16`), else fp32;
+    training fp32 (:func:`resolve_precision`)."""
+
+
+#: CPU flags (``/proc/cpuinfo``) of native bf16 arithmetic.
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+@functools.cache
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags from ``/proc/cpuinfo`` (empty where there is no such file)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith("flags") and ":" in line:
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
+
+
+def native_bf16(device_type: str = "cpu") -> bool:
+    """Whether ``device_type`` does bf16 arithmetic natively (not emulated).
+
+    On the CPU: AMX-BF16 or AVX512-BF16 among the flags (:data:`BF16_FLAGS`). On CUDA:
+    ``torch.cuda.is_bf16_supported()``.
+    """
+    if device_type == "cuda":
+        import torch
+
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    return any(f in cpu_flags() for f in BF16_FLAGS)
+
+
+def resolve_precision(
+    value: str | Precision, arg: str = "precision", device_type: str = "cpu",
+    training: bool = False,
+) -> Precision:  # fmt: skip
+    """``value`` as FP32 or BF16: ``auto`` becomes what it means on this hardware.
+
+    Args:
+        value: ``fp32``, ``bf16`` or ``auto``.
+        arg: The argument's name for the error message.
+        device_type: ``cpu`` or ``cuda``.
+        training: ``auto`` is fp32 for training (bf16 training is not proven; module doc).
+    """
+    p = precision_of(value, arg)
+    if p is not Precision.AUTO:
+        return p
+    if training:
+        return Precision.FP32
+    return Precision.BF16 if native_bf16(device_type) else Precision.FP32
+
 
 def precision_of(value: str | Precision, arg: str = "precision") -> Precision:
     """``value`` as a :class:`Precision`; an unknown name lists the valid ones."""
@@ -35,8 +98,8 @@ def precision_of(value: str | Precision, arg: str = "precision") -> Precision:
 
 
 def autocast(precision: str | Precision, device_type: str = "cpu"):
-    """The context that runs a pass in ``precision`` (a no-op for fp32)."""
-    if precision_of(precision) is Precision.FP32:
+    """The context that runs a pass in ``precision`` (a no-op for fp32; ``auto`` resolved)."""
+    if resolve_precision(precision, device_type=device_type) is Precision.FP32:
         return contextlib.nullcontext()
     import torch
 

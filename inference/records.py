@@ -13,7 +13,7 @@ import math
 import operator
 from dataclasses import dataclass, field
 
-from ppl_ood.inference.precision import precision_of
+from ppl_ood.inference.precision import resolve_precision
 
 
 @dataclass
@@ -70,7 +70,7 @@ class TrainConfig:
         p = self.patience
         if p is not None and (isinstance(p, bool) or not isinstance(p, int) or p < 1):
             raise ValueError(f"patience: must be a positive integer or None, got {p!r}")
-        self.precision = precision_of(self.precision).value
+        self.precision = resolve_precision(self.precision, training=True).value
         dev = self.device
         named = isinstance(dev, str) and (dev in ("cpu", "cuda", "auto") or dev.startswith("cuda:"))
         if not named:

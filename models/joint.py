@@ -192,12 +192,26 @@ def amortized_guide(
         weight_draws: (S, P) draws of the family's posterior (default
             ``fam.sample_weight_draws(S)``), entered as one point mass per particle.
     """
-    b = images.shape[0]
     if weight_draws is None:
         weight_draws = fam.sample_weight_draws(num_samples)  # (S, P)
     with pyro.plate(SAMPLES_PLATE, num_samples, dim=-2):
         pyro.sample(WEIGHT_SITE, dist.Delta(weight_draws.unsqueeze(1), event_dim=1))
         if vae is not None:
-            with pyro.plate(IMAGES_PLATE, b, dim=-1):
-                loc, scale = vae.encode(images)  # (B, D) each
-                pyro.sample("z", dist.Normal(loc, scale).to_event(1))  # (S, B, D)
+            _latent_site(vae, images)
+
+
+def encoder_guide(vae: Any, images: Tensor, num_samples: int = 1) -> None:
+    r"""The latent part of :func:`amortized_guide`: :math:`z \sim q_\phi(z \mid x^*)`, (S, B, D).
+
+    Traced on its own by :func:`~ppl_ood.inference.predictive.draw_analogues`, which draws the
+    z of a batch once for every family (its site ``z`` and the plates are the guide's).
+    """
+    with pyro.plate(SAMPLES_PLATE, num_samples, dim=-2):
+        _latent_site(vae, images)
+
+
+def _latent_site(vae: Any, images: Tensor) -> None:
+    """The site ``z`` of the guides, inside the samples plate."""
+    with pyro.plate(IMAGES_PLATE, images.shape[0], dim=-1):
+        loc, scale = vae.encode(images)  # (B, D) each
+        pyro.sample("z", dist.Normal(loc, scale).to_event(1))  # (S, B, D)

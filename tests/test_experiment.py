@@ -94,7 +94,7 @@ def test_builtin_experiments_and_presets_load():
         ({"drive_envs": ["moon"]}, "moon"),
         ({"ttc": "soon"}, "ttc"),
         ({"samples": 1}, "samples"),
-        ({"precision": "fp16"}, r"precision: unknown name 'fp16'; valid names are: bf16, fp32"),
+        ({"precision": "fp16"}, r"precision: unknown name 'fp16'; valid names are: auto, bf16, fp32"),
         ({"recon_families": ["bbb"], "families": ["deterministic"]}, "recon_families"),
     ],
 )

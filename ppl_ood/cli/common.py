@@ -23,14 +23,15 @@ PRECISIONS = tuple(p.value for p in Precision)
 
 
 def add_precision(p: argparse.ArgumentParser, default: str | None = "fp32") -> None:
-    """Add ``--precision fp32|bf16`` to ``p`` (``default`` None: the experiment file's)."""
+    """Add ``--precision fp32|bf16|auto`` to ``p`` (``default`` None: the experiment file's)."""
     said = "the experiment's, fp32 unless it says" if default is None else default
     p.add_argument(
         "--precision",
         choices=PRECISIONS,
         default=default,
-        help=f"arithmetic of the network passes: fp32, or bf16 autocast (faster on CPUs with "
-        f"AMX/AVX512-BF16 and on GPUs; default {said})",
+        help=f"arithmetic of the network passes: fp32, bf16 autocast (faster on CPUs with "
+        f"AMX/AVX512-BF16 and on GPUs, emulated and slower elsewhere), or auto (bf16 "
+        f"prediction only where the hardware has native bf16, fp32 training; default {said})",
     )
 
 

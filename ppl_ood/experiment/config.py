@@ -104,7 +104,8 @@ class ExperimentConfig:
         drive_envs: Environments of the drive figure (empty: no drive figure).
         drive_steps: Decisions per drive.
         plugins: Modules imported first (user code registering its parts).
-        precision: ``fp32`` (default) or ``bf16``: the arithmetic of training and prediction
+        precision: ``fp32`` (default), ``bf16`` or ``auto`` (bf16 prediction only where the
+            hardware has native bf16, training fp32): the arithmetic of training and prediction
             (:class:`~ppl_ood.inference.precision.Precision`; ``reproduce --precision``).
         device: ``cpu`` (default), ``cuda`` or ``auto``: where training and prediction run
             (:mod:`ppl_ood.inference.device`; ``reproduce --device``); not part of the run's

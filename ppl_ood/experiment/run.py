@@ -117,12 +117,18 @@ class Run(RunLayout):
         )
         self.record_time("data", time.perf_counter() - t0)
 
-    def _precision(self) -> dict:
+    def _precision(self, training: bool = False) -> dict:
         """``{"precision": ...}`` for a task spec; empty for fp32.
 
-        Run folders made before the option existed (all fp32) so still match their requests.
+        ``auto`` is stored as what it means for the task here (fp32 for training; for
+        prediction bf16 only on native-bf16 hardware), so that a rerun with ``fp32`` on a
+        machine without bf16 finds its files. Run folders made before the option existed (all
+        fp32) so still match their requests.
         """
-        p = self.cfg.precision
+        from ppl_ood.inference.precision import resolve_precision
+
+        dev = "cuda" if str(self.cfg.device).startswith("cuda") else "cpu"
+        p = resolve_precision(self.cfg.precision, device_type=dev, training=training).value
         return {} if p == "fp32" else {"precision": p}
 
     def _device(self, encoder: str | None = None) -> dict:
@@ -151,7 +157,7 @@ class Run(RunLayout):
             "val_fraction": c.val_fraction,
             "plugins": list(c.plugins),
             "progress": False,
-            **self._precision(),
+            **self._precision(training=True),
             **self._device(),
             **extra,
         }
@@ -255,23 +261,32 @@ class Run(RunLayout):
         }
 
     def predict(self, seed: int) -> None:
-        """Predict every row on every evaluated set, the NLL of x*, and the subset rows."""
+        """Predict every row on every evaluated set, the NLL of x*, and the subset rows.
+
+        The rows of one set and one encoder that reads the VAE form one task
+        (:func:`~ppl_ood.experiment.tasks.predict_group_task`): the VAE encodes and decodes each
+        batch once for all of them, and the NLL of x* comes from the amortized group's own
+        draws (when its K fits in S and the run is fp32). Rows without the VAE stay one task
+        each. The largest tasks go first, so that the workers finish together.
+        """
         from ppl_ood.registry import ENCODERS
 
         c = self.cfg
         vae = str(self.checkpoint(seed, "vae"))
-        tasks, cached = [], []
-        for k, eval_set in enumerate(c.eval_sets):
+        groups: dict[tuple, list[dict]] = {}
+        tasks, nlls = [], {}
+        for eval_set in c.eval_sets:
             files, idx = self.eval_indices(eval_set, seed)
             base = {"files": files, "samples": c.samples, "ttc": c.ttc, "seed": seed}
             base |= {"decode": c.vae["decode"], "plugins": list(c.plugins), **self._precision()}
             for row in [*self.subset_rows(), *self.rows()]:
-                task = ("predict", self._predict_spec(seed, row, base, idx, eval_set))
-                if ENCODERS.get(row.encoder, "encoders").cache_option is not None:
-                    cached.append((c.families.index(row.family), k, task))
+                spec = self._predict_spec(seed, row, base, idx, eval_set)
+                if ENCODERS.get(row.encoder, "encoders").needs_vae:
+                    key = (eval_set, row.encoder, len(spec["indices"]))
+                    groups.setdefault(key, []).append(spec)
                 else:
-                    tasks.append(task)
-            nll = {
+                    tasks.append(("predict", spec))
+            nlls[eval_set] = {
                 "files": files,
                 "indices": idx,
                 "vae": vae,
@@ -280,10 +295,28 @@ class Run(RunLayout):
                 "plugins": list(c.plugins),
                 "out": str(self.prediction(seed, eval_set, NLL_ROW)),
             }
-            tasks.append(("nll", nll))
-        # Rows of a caching encoder first, family by family: the first family's tasks fill the
-        # cache set by set (in parallel), the other families' tasks then read it.
-        tasks = [t for *_, t in sorted(cached, key=lambda x: x[:2])] + tasks
+        shared_nll = c.nll_samples <= c.samples and c.precision == "fp32"
+        for (eval_set, encoder, n), rows in groups.items():
+            nll = None
+            if shared_nll and encoder == "amortized" and n == len(nlls[eval_set]["indices"]):
+                nll = nlls.pop(eval_set) | {
+                    "from_analogues": True, "samples": c.samples, "batch": rows[0]["batch"],
+                    "decode": c.vae["decode"],
+                }  # fmt: skip
+            tasks.append(("predict_group", {"rows": rows, "nll": nll}))
+        tasks += [("nll", spec) for spec in nlls.values()]  # those no group computes
+
+        def cost(task: tuple[str, dict]) -> float:  # decoded images and predictor passes
+            kind, spec = task
+            if kind == "predict_group":
+                r = spec["rows"][0]
+                scale = 1000.0 if r["encoder"] in ("mcmc", "smc") else 1.0
+                return len(r["indices"]) * r["samples"] * (scale + 0.25 * len(spec["rows"]))
+            if kind == "predict":
+                return 0.25 * len(spec["indices"]) * spec["samples"]
+            return len(spec["indices"]) * spec["nll_samples"]
+
+        tasks.sort(key=cost, reverse=True)
         self._run(f"predict (seed {seed})", tasks)
         self.mark_done(seed)
 

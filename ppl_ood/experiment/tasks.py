@@ -257,6 +257,65 @@ def predict_task(spec: dict) -> dict:
     return _finish(spec, pred.arrays() | stored, t0)
 
 
+#: The spec keys every row of a prediction group shares (the analogues depend on them alone).
+GROUP_KEYS = (
+    "files", "indices", "vae", "encoder", "encoder_options", "samples", "decode", "seed",
+    "batch", "plugins", "precision", "device",
+)  # fmt: skip
+
+
+def predict_group_task(spec: dict) -> dict:
+    """Every row of one set and encoder on one draw of analogues, and the NLL of x* from it.
+
+    Spec keys: ``rows``, a list of :func:`predict_task` specs that agree on :data:`GROUP_KEYS`
+    (they differ in ``predictor`` and ``out``), and ``nll``: an :func:`nll_task` spec computed
+    from the same draws (``from_analogues`` true; amortized encoder), or None. The motions are
+    read, the VAE loaded and each batch's z and x drawn and decoded once
+    (:func:`~ppl_ood.inference.batched.predict_families`); each row's file is written as
+    :func:`predict_task` writes it, with that row's own request, so a finished row is skipped and
+    only the missing ones run, on the same analogues (a family's numbers do not depend on which
+    rows run beside it).
+    """
+    rows = [r for r in spec["rows"] if not _done(r)]
+    nll = spec.get("nll")
+    nll = nll if nll is not None and not _done(nll) else None
+    outs = [r["out"] for r in spec["rows"]] + ([spec["nll"]["out"]] if spec.get("nll") else [])
+    if not rows and nll is None:
+        return {"out": outs, "skipped": True}
+    first = spec["rows"][0]
+    for r in spec["rows"]:
+        bad = [k for k in GROUP_KEYS if r.get(k) != first.get(k)]
+        if bad:
+            raise ValueError(f"rows: a prediction group's rows differ in {bad}; group by them")
+    if nll is not None and (
+        first["encoder"] != "amortized" or nll["indices"] != first["indices"]
+        or nll["nll_samples"] > first["samples"] or first.get("precision", "fp32") != "fp32"
+    ):  # fmt: skip
+        raise ValueError("nll: the shared NLL needs the rows' motions, amortized, fp32, K <= S")
+    from ppl_ood.inference.batched import predict_families
+    from ppl_ood.models.io import load_family, load_vae
+
+    t0 = _start(first)
+    vae = load_vae(first["vae"])
+    fams = {r["out"]: load_family(r["predictor"]) for r in rows}
+    if not fams:  # only the NLL is missing: the latents are drawn, no family is run
+        fams = {first["out"]: load_family(first["predictor"])}
+    m, stored = _motions(first)
+    preds, nlls = predict_families(
+        vae, fams, m.images, m.actions, encoder=first["encoder"], num_samples=first["samples"],
+        ttc=first["ttc"], seed=first["seed"], batch=first["batch"],
+        decode=first.get("decode", "sample"), encoder_options=first.get("encoder_options") or {},
+        precision=first.get("precision", "fp32"), device=first.get("device", "cpu"),
+        nll_samples=None if nll is None else nll["nll_samples"],
+    )  # fmt: skip
+    seconds = (time.perf_counter() - t0) / max(1, len(rows) + (nll is not None))
+    for r in rows:
+        write_result(Path(r["out"]), preds[r["out"]].arrays() | stored, _request(r), seconds)
+    if nll is not None:
+        write_result(Path(nll["out"]), {"nll": nlls} | stored, _request(nll), seconds)
+    return {"out": outs, "skipped": False, "seconds": time.perf_counter() - t0}
+
+
 def nll_task(spec: dict) -> dict:
     """The VAE's importance-sampled NLL of the motions' images (nats per image).
 
@@ -278,5 +337,11 @@ def nll_task(spec: dict) -> dict:
 
 
 def run_task(kind: str, spec: dict) -> dict:
-    """Dispatch ``kind`` (``train`` | ``predict`` | ``nll``) to its task (one pool, all kinds)."""
-    return {"train": train_task, "predict": predict_task, "nll": nll_task}[kind](spec)
+    """Dispatch ``kind`` (``train`` | ``predict`` | ``predict_group`` | ``nll``) to its task."""
+    tasks = {
+        "train": train_task,
+        "predict": predict_task,
+        "predict_group": predict_group_task,
+        "nll": nll_task,
+    }
+    return tasks[kind](spec)

@@ -35,7 +35,7 @@ def _split(n=64):
 
 
 def test_unknown_precision_names_the_argument_and_the_choices():
-    with pytest.raises(UnknownNameError, match=r"precision.*bf16, fp32"):
+    with pytest.raises(UnknownNameError, match=r"precision.*auto, bf16, fp32"):
         TrainConfig(precision="fp16")
     with pytest.raises(UnknownNameError, match="--precision"):
         precision_of("half", "--precision")
@@ -115,3 +115,31 @@ def test_checkpoint_without_precision_counts_as_fp32(tmp_path):
     assert checkpoint_matches(spec, vae.config(), cfg.to_dict())
     bf16 = TrainConfig(epochs=1, batch_size=16, precision="bf16", progress=False)
     assert not checkpoint_matches(spec, vae.config(), bf16.to_dict())
+
+
+def test_auto_is_bf16_only_where_the_cpu_has_native_bf16(monkeypatch):
+    """``auto``: bf16 prediction on AMX/AVX512-BF16, fp32 on AVX2-only CPUs; training fp32."""
+    import ppl_ood.inference.precision as prec
+    from ppl_ood.inference.precision import resolve_precision
+
+    for flags, want in [({"avx2", "fma"}, Precision.FP32), ({"avx2", "amx_bf16"}, Precision.BF16),
+                        ({"avx512f", "avx512_bf16"}, Precision.BF16)]:  # fmt: skip
+        monkeypatch.setattr(prec, "cpu_flags", lambda f=flags: frozenset(f))
+        assert resolve_precision("auto") is want
+        assert resolve_precision("auto", training=True) is Precision.FP32
+        assert resolve_precision("bf16") is Precision.BF16  # asked for by name: as asked
+        assert TrainConfig(precision="auto").precision == "fp32"  # stored resolved
+    monkeypatch.setattr(prec, "cpu_flags", lambda: frozenset({"avx2"}))
+    with autocast("auto"):
+        assert (torch.randn(4, 4) @ torch.randn(4, 4)).dtype == torch.float32
+    with pytest.raises(UnknownNameError, match="precision"):
+        resolve_precision("fastest")
+
+
+def test_cpu_flags_are_read_from_proc_cpuinfo():
+    from ppl_ood.inference.precision import cpu_flags
+
+    flags = cpu_flags()
+    assert isinstance(flags, frozenset)
+    if flags:  # Linux: every x86-64 CPU of this project's kind has SSE2
+        assert "sse2" in flags or "fp" in flags or "asimd" in flags
