@@ -12,6 +12,8 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 RUN_DIR ?= runs/textures-quick
 DATA_DIR ?= runs/quick
+# Test processes (pytest-xdist): both cores of the project's machine; each module stays on one.
+TEST_WORKERS ?= 2
 BIN := $(VENV)/bin
 
 .PHONY: install run data test tutorial notebooks clean
@@ -33,7 +35,7 @@ data: install
 
 test: install
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadgroup
 
 tutorial: install
 	$(BIN)/python -m ppl_ood.tutorial --scale full

@@ -162,3 +162,37 @@ def run_tasks(
         return results
     finally:
         bar.close()
+
+
+class Background:
+    """``fn(*args)`` in one spawned worker process while this process goes on (a context).
+
+    ``with Background(fn, *args) as job: ...; job.result()``; with ``enabled=False`` (one
+    worker) ``result()`` runs it here instead. The worker is set up as :func:`run_tasks`'s are
+    (one thread, dies with its parent); leaving the block waits for it.
+    """
+
+    def __init__(self, fn: Callable[..., Any], *args: Any, enabled: bool = True) -> None:
+        self.fn, self.args, self.enabled = fn, args, enabled
+        self._pool: ProcessPoolExecutor | None = None
+        self._future = None
+
+    def __enter__(self) -> Background:
+        if self.enabled:
+            self._pool = ProcessPoolExecutor(
+                max_workers=1, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                initargs=(1,),
+            )  # fmt: skip
+            self._future = self._pool.submit(self.fn, *self.args)
+        return self
+
+    def result(self) -> Any:
+        """The function's return value (its exception is raised here)."""
+        if self._future is None:
+            return self.fn(*self.args)
+        return self._future.result()
+
+    def __exit__(self, *exc: object) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+

@@ -18,7 +18,11 @@ This script measures, on one thread and in one run:
   its speed-up, and how often the intervention decision
   changes over a set of images and betas, next to how often it changes between two fp32 runs with
   different seeds (the Monte Carlo noise floor of a 100-sample decision);
-* a plain-PyTorch version of the same computation, to show the Pyro query's overhead.
+* a plain-PyTorch version of the same computation, to show the Pyro query's overhead;
+* ``floors``: each family + VAE decision at S = 32 (one motion, and per motion in a batch of
+  32) against its floor, its FLOPs at the measured matmul rate (target: within 2x in fp32, 3x
+  in bf16 where the CPU has native bf16), the CPU's name, and the shared-analogue prediction of
+  every family against one family per call.
 
 Models: with ``PPL_OOD_BENCH_VAE`` and ``PPL_OOD_BENCH_PREDICTOR`` (checkpoint folders) set,
 the trained models are used; otherwise random-initialised ones of the paper's sizes (FLOPs and
@@ -172,6 +176,85 @@ def _decision_changes(vae, fam, images, actions, num_samples) -> dict:
     }
 
 
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or the platform's processor string."""
+    import platform
+    from pathlib import Path
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _floors(vae, fams, images, actions, peak: float, peak_bf16: float, repeats: int) -> dict:
+    """Each family + VAE decision at S = 32 against its floor: FLOPs / the matmul rate.
+
+    ``B = 1``: one motion, as a robot decides; ``B = 32``: a batch of the experiments'
+    size, per motion. ``shared``: every family on one draw of analogues per batch
+    (``predict_families``, what the experiments run) against one family per call. bf16 rows
+    only where the CPU has native bf16 (else emulated: not a mode anyone should run).
+    """
+    from ppl_ood.inference.batched import predict_families, predict_motions
+    from ppl_ood.inference.precision import native_bf16
+
+    s = 32
+    native = native_bf16()
+    out: dict = {"num_samples": s, "native_bf16": native, "target_ratio_fp32": 2.0,
+                 "target_ratio_bf16": 3.0}  # fmt: skip
+    for b in (1, images.shape[0]):
+        x, a = images[:b], actions[:b]
+        for name, fam in fams.items():
+            draws = fam.sample_weight_draws(s)
+
+            def decide(precision="fp32", fam=fam, draws=draws, x=x, a=a):
+                return posterior_predictive(vae, fam, x, a, num_samples=s, seed=0,
+                                            weight_draws=draws, precision=precision)  # fmt: skip
+
+            flops = count_flops(decide)
+            t32 = best_time(decide, repeats)
+            row = {
+                "motions": b,
+                "gflop_per_motion": flops / b / 1e9,
+                "ms_per_motion_fp32": 1e3 * t32 / b,
+                "floor_ms_per_motion_fp32": 1e3 * flops / peak / b,
+                "ratio_to_floor_fp32": t32 / (flops / peak),
+            }
+            if native:
+                t16 = best_time(lambda d=decide: d("bf16"), repeats)
+                row |= {
+                    "ms_per_motion_bf16": 1e3 * t16 / b,
+                    "floor_ms_per_motion_bf16": 1e3 * flops / peak_bf16 / b,
+                    "ratio_to_floor_bf16": t16 / (flops / peak_bf16),
+                }
+            out[f"{name}/B={b}"] = row
+    x, a = images, actions
+
+    def sep():
+        return [predict_motions(vae, f, x, a, num_samples=s, batch=len(x)) for f in fams.values()]
+
+    def shared():
+        return predict_families(vae, fams, x, a, num_samples=s, batch=len(x))
+
+    flops_sep, flops_shared = count_flops(sep), count_flops(shared)
+    t_sep, t_shared = best_time(sep, repeats), best_time(shared, repeats)
+    out["shared"] = {
+        "families": list(fams),
+        "motions": len(x),
+        "gflop_one_family_per_call": flops_sep / 1e9,
+        "gflop_shared": flops_shared / 1e9,
+        "seconds_one_family_per_call": t_sep,
+        "seconds_shared": t_shared,
+        "speedup": t_sep / t_shared,
+        "ms_per_family_decision_shared": 1e3 * t_shared / len(x) / len(fams),
+        "ratio_to_floor_shared_fp32": t_shared / (flops_shared / peak),
+    }
+    return out
+
+
 def _run(tiny: bool) -> dict:
     num_samples = 20 if tiny else 100
     repeats = 3 if tiny else 7
@@ -182,6 +265,7 @@ def _run(tiny: bool) -> dict:
     peak = matmul_rate(size, seconds=0.3 if tiny else 2.0)
     peak_bf16 = matmul_rate(size, torch.bfloat16, seconds=0.3 if tiny else 2.0)
     out: dict = {
+        "cpu": cpu_name(),
         "models": source,
         "images": image_source,
         "threads": 1,
@@ -203,6 +287,8 @@ def _run(tiny: bool) -> dict:
         out[f"{name}/plain_torch_seconds"] = t_plain
         out[f"{name}/pyro_overhead_ratio"] = t_pyro / t_plain
         out[f"{name}/decisions"] = _decision_changes(vae, fam, images, actions, num_samples)
+    bx, ba, _ = _images(4 if tiny else 32)
+    out["floors"] = _floors(vae, fams, bx, ba, peak, peak_bf16, repeats)
     return out
 
 

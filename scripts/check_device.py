@@ -42,7 +42,7 @@ TINY = {
     "nll_samples": 2,
     "vae": {"epochs": 1},
     "families": {"bootstrap": {"num_members": 2}},
-    "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4}},
+    "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4, "mode_steps": 10}},
     "recon_images": 2,
     "latent_images": 4,
     "latent_samples": 3,

@@ -48,3 +48,39 @@ def make_motions(tmp_path_factory):
         return cache[(n, seed)]
 
     return make
+
+
+#: Tests that start a local Ray cluster: one xdist worker runs them all, one after another
+#: (two clusters at once would compete for Ray's fixed default ports).
+RAY_GROUP = "ray"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Group the tests for ``pytest -n 2 --dist loadgroup`` (what ``make test`` runs).
+
+    Each module is one group, so its module-scoped fixtures (the tiny experiment run, the Ray
+    cluster) are built once, on one worker, as in a serial run; the tests that start a Ray
+    cluster share one group, and each script of ``test_scripts`` is a group of its own (they
+    share nothing). Without pytest-xdist the marks do nothing.
+    """
+    def group(item) -> str:
+        module = item.module.__name__
+        if module.endswith("test_ray") or "bench_scale" in item.name:
+            return RAY_GROUP
+        # each script runs in a subprocess of its own, with no fixture to share: one group each
+        return item.nodeid if module.endswith("test_scripts") else module
+
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(group(item)))
+
+    # The longest groups first (measured), so that the two workers finish together.
+    def rank(item) -> int:
+        name = group(item).rsplit(".", 1)[-1].split("::")[0].removesuffix(".py")
+        name = name.rsplit("/", 1)[-1]
+        return LONGEST.index(name) if name in LONGEST else len(LONGEST)
+
+    items.sort(key=rank)  # stable: the order within a module is kept
+
+
+#: Groups in decreasing wall time (``pytest --durations``), scheduled first.
+LONGEST = (RAY_GROUP, "test_experiment", "test_scripts", "test_tutorials", "test_kill_resume")

@@ -26,7 +26,7 @@ TINY = {
     "nll_samples": 2,
     "vae": {"epochs": 1},
     "families": {"bootstrap": {"num_members": 2}},
-    "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4}},
+    "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4, "mode_steps": 10}},
     "recon_images": 2,
     "latent_images": 4,
     "latent_samples": 3,
@@ -94,7 +94,8 @@ def test_builtin_experiments_and_presets_load():
         ({"drive_envs": ["moon"]}, "moon"),
         ({"ttc": "soon"}, "ttc"),
         ({"samples": 1}, "samples"),
-        ({"precision": "fp16"}, r"precision: unknown name 'fp16'; valid names are: auto, bf16, fp32"),
+        ({"precision": "fp16"}, r"precision: unknown name 'fp16'; valid names are: auto, bf16, "
+                                   "fp32"),
         ({"recon_families": ["bbb"], "families": ["deterministic"]}, "recon_families"),
     ],
 )
@@ -356,3 +357,22 @@ def test_a_finished_run_is_extended_by_smc_rows_sharing_one_sampler_run(
     assert line["nll_median"] > 0 and "iwae_nll_median" in line
     table = (folder / "table.md").read_text()
     assert "the first 12 motions, with SMC" in table and "BBB + VAE (SMC)" in table
+
+
+def test_the_device_check_compares_the_in_distribution_scores(tiny_run):
+    """scripts/check_device.py's verdict: equal runs agree, a moved score beyond tolerance not."""
+    import copy
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "check_device.py"
+    spec = importlib.util.spec_from_file_location("check_device", path)
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    _, _, report = tiny_run
+    same = check.compare_runs(report, report)
+    assert same["ok"] and same["max_diff"] == 0 and same["rows"]
+    moved = copy.deepcopy(report)
+    row = next(iter(moved["sets"]["train"]["scores"]))
+    moved["sets"]["train"]["scores"][row][0]["auroc_2s"] += 2 * check.TOLERANCE
+    assert not check.compare_runs(report, moved)["ok"]

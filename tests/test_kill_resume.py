@@ -150,7 +150,7 @@ def test_reproduce_killed_anywhere_then_rerun_gives_the_same_metrics(tmp_path):
     tiny = json.dumps({"motions": 48, "predictor_epochs": 2, "samples": 3, "test_motions": 24,
                        "train_eval_motions": 12, "nll_samples": 2, "vae": {"epochs": 2},
                        "families": {"bootstrap": {"num_members": 2}},
-                       "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4}},
+                       "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4, "mode_steps": 10}},
                        "recon_images": 2, "latent_images": 4, "latent_samples": 3})  # fmt: skip
     code = ("import json, sys; from ppl_ood.experiment import load_experiment, reproduce\n"
             f"reproduce(load_experiment('textures', 'quick', json.loads({tiny!r})), sys.argv[1],"

@@ -76,7 +76,7 @@ def test_a_tiny_reproduce_on_the_cluster_gives_the_metrics_of_a_local_run(cluste
     tiny = {"motions": 32, "predictor_epochs": 1, "samples": 3, "test_motions": 12,
             "train_eval_motions": 8, "nll_samples": 2, "vae": {"epochs": 1},
             "families": {"bootstrap": {"num_members": 2}},
-            "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4}},
+            "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4, "mode_steps": 10}},
             "recon_images": 2, "latent_images": 4, "latent_samples": 3,
             "drive_steps": 3}  # fmt: skip
     local_cfg = load_experiment("obstacles", "quick", tiny)

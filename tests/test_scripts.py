@@ -16,6 +16,7 @@ TINY_ARGS: dict[str, list[str]] = {
     "bench_models.py": ["--part", "all", "--tiny"],
     "bench_scale.py": ["--tiny"],
     "bench_sim.py": ["--tiny"],
+    "check_device.py": [],  # without CUDA it writes the skipped record
     "check_models.py": ["--tiny"],
     "compare_vae.py": ["--tiny"],
     "results_page.py": ["--tiny"],

@@ -161,8 +161,10 @@ def motion_intervals(
     n = len(next(iter(rows.values()))["index"])
     rng = np.random.default_rng(seed)
     vals = []
+    need = ("deterministic", NLL_ROW) if row == DET_NLL else (row,)
+    used = {k: rows[k] for k in need if k in rows}  # resample only what the curve reads
     for _ in range(n_boot):
-        sub = _resample(rows, rng.integers(0, n, n))
+        sub = _resample(used, rng.integers(0, n, n))
         try:
             cv = _curve_of(row, sub, betas, rules)
         except ValueError:

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -187,8 +188,30 @@ def _drives(run: Run):
     )
 
 
-def write_figures(run: Run, sets: dict) -> dict[str, str]:
-    """Write every figure the run's files allow; return figure name -> path."""
+def latent_map_file(run: Run) -> str | None:
+    """Compute and write ``figures/latent_map.png`` (t-SNE, the report's longest figure).
+
+    A top-level function, so that the report runs it in a worker process while it evaluates
+    the run (:class:`ppl_ood.parallel.Background`). Returns the path, or None without a VAE.
+    """
+    from ppl_ood.figures import save_figure
+    from ppl_ood.models.io import load_vae
+    from ppl_ood.registry import load_plugins
+
+    load_plugins(list(run.cfg.plugins), "plugins")
+    vae_dir = run.checkpoint(0, "vae")
+    if not (vae_dir / "meta.json").is_file():
+        return None
+    fig = _latents(run, load_vae(vae_dir))
+    return str(save_figure(fig, run.root / "figures" / "latent_map.png"))
+
+
+def write_figures(run: Run, sets: dict, latent_map: Any = None) -> dict[str, str]:
+    """Write every figure the run's files allow; return figure name -> path.
+
+    ``latent_map``: a :class:`~ppl_ood.parallel.Background` job of :func:`latent_map_file`
+    already under way (else the latent map is computed here).
+    """
     from ppl_ood.experiment.tasks import read_result
     from ppl_ood.figures import curves_figure, nll_histogram_figure, save_figure
     from ppl_ood.models.io import load_vae
@@ -229,7 +252,9 @@ def write_figures(run: Run, sets: dict) -> dict[str, str]:
         if (run.checkpoint(0, run.drive_row()) / "meta.json").is_file():
             for name, fig in _teaching(run, vae).items():
                 save(name, fig)
-        save("latent_map", _latents(run, vae))
+        path = latent_map.result() if latent_map is not None else latent_map_file(run)
+        if path is not None:
+            written["latent_map"] = path
     if run.cfg.drive_envs and all(run.drive_file(e).is_file() for e in run.cfg.drive_envs):
         save("drives", _drives(run))
     return written
