@@ -75,8 +75,7 @@ def pytest_collection_modifyitems(config, items):
 
     # The longest groups first (measured), so that the two workers finish together.
     def rank(item) -> int:
-        name = group(item).rsplit(".", 1)[-1].split("::")[0].removesuffix(".py")
-        name = name.rsplit("/", 1)[-1]
+        name = RAY_GROUP if group(item) == RAY_GROUP else item.module.__name__.rsplit(".")[-1]
         return LONGEST.index(name) if name in LONGEST else len(LONGEST)
 
     items.sort(key=rank)  # stable: the order within a module is kept
