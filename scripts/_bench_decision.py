@@ -205,7 +205,7 @@ def _floors(vae, fams, images, actions, peak: float, peak_bf16: float, repeats: 
     native = native_bf16()
     out: dict = {"num_samples": s, "native_bf16": native, "target_ratio_fp32": 2.0,
                  "target_ratio_bf16": 3.0}  # fmt: skip
-    for b in (1, images.shape[0]):
+    for b in sorted({1, images.shape[0]}):
         x, a = images[:b], actions[:b]
         for name, fam in fams.items():
             draws = fam.sample_weight_draws(s)
@@ -287,8 +287,8 @@ def _run(tiny: bool) -> dict:
         out[f"{name}/plain_torch_seconds"] = t_plain
         out[f"{name}/pyro_overhead_ratio"] = t_pyro / t_plain
         out[f"{name}/decisions"] = _decision_changes(vae, fam, images, actions, num_samples)
-    bx, ba, _ = _images(4 if tiny else 32)
-    out["floors"] = _floors(vae, fams, bx, ba, peak, peak_bf16, repeats)
+    bx, ba, _ = _images(1 if tiny else 32)  # tiny: one motion, the smoke test's seconds
+    out["floors"] = _floors(vae, fams, bx, ba, peak, peak_bf16, 1 if tiny else repeats)
     return out
 
 

@@ -376,3 +376,16 @@ def test_the_device_check_compares_the_in_distribution_scores(tiny_run):
     row = next(iter(moved["sets"]["train"]["scores"]))
     moved["sets"]["train"]["scores"][row][0]["auroc_2s"] += 2 * check.TOLERANCE
     assert not check.compare_runs(report, moved)["ok"]
+
+
+def test_early_stopping_replayed_on_a_curve_says_what_a_smaller_patience_keeps(tiny_run):
+    from ppl_ood.experiment.report import kept_by_patience, kept_epoch
+
+    curve = [5.0, 4.0, 4.5, 4.6, 3.0, 3.1, 3.2, 3.3]
+    assert kept_epoch(curve, 2) == (2, 4)  # two epochs without a new best after epoch 2
+    assert kept_epoch(curve, 3) == (5, 8)  # waits past the plateau, finds epoch 5
+    assert kept_by_patience(curve, 3) == {"1": [2, 3], "2": [2, 4], "3": [5, 8]}
+    _, out, report = tiny_run
+    rec = report["training"]["seed_0/vae"]
+    assert rec["epochs_after_best"] == rec["epochs_run"] - rec["best_epoch"]
+    assert "what early stopping threw away" in (out / "table.md").read_text()

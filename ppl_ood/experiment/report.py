@@ -168,14 +168,44 @@ def training_records(run: Run) -> dict[str, dict]:
             rec = meta.get("record") or {}
             if rec.get("seconds") is None:
                 continue
+            run_epochs = int(rec.get("epochs_run", 0))
+            best = int(rec.get("best_epoch", -1)) + 1
             out[f"seed_{s}/{m}"] = {
                 "seconds": float(rec["seconds"]),
-                "epochs_run": int(rec.get("epochs_run", 0)),
+                "epochs_run": run_epochs,
                 "epochs": (meta.get("train_config") or {}).get("epochs"),
-                "best_epoch": int(rec.get("best_epoch", -1)) + 1,
+                "best_epoch": best,
                 "stopped_early": bool(rec.get("stopped_early", False)),
+                # what early stopping threw away: the epochs after the kept one
+                "epochs_after_best": max(0, run_epochs - best),
+                "seconds_after_best": float(rec["seconds"]) * max(0, run_epochs - best)
+                / max(1, run_epochs),
+                "kept_epoch_by_patience": kept_by_patience(rec.get("val_losses") or []),
             }
     return out
+
+
+def kept_epoch(val_losses: list[float], patience: int) -> tuple[int, int]:
+    """``(kept epoch, epochs run)`` (1-based) of early stopping with ``patience`` on a curve.
+
+    The rule of :func:`ppl_ood.inference.fit.fit_svi`: stop after ``patience`` epochs without a
+    new best; keep the best. Replayed on a recorded validation curve, it says what a smaller
+    patience would have kept, without training again.
+    """
+    best, best_at, bad = float("inf"), 0, 0
+    for epoch, v in enumerate(val_losses):
+        if v < best:
+            best, best_at, bad = v, epoch, 0
+        else:
+            bad += 1
+        if bad >= patience and epoch + 1 < len(val_losses):
+            return best_at + 1, epoch + 1
+    return best_at + 1, len(val_losses)
+
+
+def kept_by_patience(val_losses: list[float], most: int = 5) -> dict[str, list[int]]:
+    """``{patience: [kept epoch, epochs run]}`` for patience 1..``most`` on a recorded curve."""
+    return {str(p): list(kept_epoch(val_losses, p)) for p in range(1, most + 1)}
 
 
 def _training_lines(training: dict[str, dict]) -> str:
@@ -185,12 +215,28 @@ def _training_lines(training: dict[str, dict]) -> str:
         + (", stopped early)" if v["stopped_early"] else ")")
         for k, v in training.items()
     )
+    after = sum(v["epochs_after_best"] for v in training.values())
+    after_s = sum(v["seconds_after_best"] for v in training.values())
+    total_s = sum(v["seconds"] for v in training.values())
+    same = {  # the smallest patience that keeps every model's kept epoch (on these curves)
+        p: all(v["kept_epoch_by_patience"].get(str(p), [0])[0] == v["best_epoch"]
+               for v in training.values())
+        for p in range(1, 6)
+    }  # fmt: skip
+    smallest = min((p for p, ok in same.items() if ok), default=None)
+    waste = (
+        f"\n\nEpochs after the kept one (what early stopping threw away): {after} in all, about "
+        f"{after_s:.0f} s of the {total_s:.0f} s of training; replayed on the recorded "
+        "validation curves, the smallest patience that keeps every model's epoch is "
+        f"{smallest}."
+    )
     return (
         "Training time recorded in each checkpoint (s; also when trained by `ppl-ood train`): "
         + seconds
         + "\n\nEpochs run of the cap per checkpoint (best: the epoch whose weights were kept; "
         + "stopped early: patience ran out before the cap): "
         + epochs
+        + waste
         + "\n"
     )
 
