@@ -36,6 +36,26 @@ TINY_NET = {
 }
 
 
+#: Experiment overrides of a tiny run (``load_experiment(name, "quick", TINY_RUN)``): small
+#: enough for the test suite, large enough that every set has crashes and non-crashes. The
+#: experiment tests and ``scripts/check_device.py`` use it.
+TINY_RUN = {
+    "motions": 48,
+    "predictor_epochs": 1,
+    "samples": 3,
+    "test_motions": 24,
+    "train_eval_motions": 12,
+    "nll_samples": 2,
+    "vae": {"epochs": 1},
+    "families": {"bootstrap": {"num_members": 2}},
+    "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4, "mode_steps": 10}},
+    "recon_images": 2,
+    "latent_images": 4,
+    "latent_samples": 3,
+    "drive_steps": 4,
+}
+
+
 def _batch(b: int = 3, seed: int = 0) -> tuple[Tensor, Tensor, Tensor]:
     g = torch.Generator().manual_seed(seed)
     images = torch.randint(0, 256, (b, 3, 36, 64), generator=g).float() / 255  # (B, 3, 36, 64)
@@ -265,6 +285,7 @@ def failing_task(out: str) -> None:
 
 
 __all__ = [
+    "TINY_RUN",
     "TINY_NET",
     "LinearGaussianDecoder",
     "check_encoder",

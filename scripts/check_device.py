@@ -32,21 +32,10 @@ import tempfile
 import time
 from pathlib import Path
 
-#: The tiny run (the sizes of tests/test_experiment.py).
-TINY = {
-    "motions": 48,
-    "predictor_epochs": 1,
-    "samples": 3,
-    "test_motions": 24,
-    "train_eval_motions": 12,
-    "nll_samples": 2,
-    "vae": {"epochs": 1},
-    "families": {"bootstrap": {"num_members": 2}},
-    "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4, "mode_steps": 10}},
-    "recon_images": 2,
-    "latent_images": 4,
-    "latent_samples": 3,
-}
+from ppl_ood.testing import TINY_RUN
+
+#: The tiny run (the sizes of the experiment tests; drives are not part of textures).
+TINY = TINY_RUN
 #: Largest |cuda - cpu| of an in-distribution score (AUROC/Brier/ECE at 2 s) that passes.
 TOLERANCE = 0.15
 SCORES = ("auroc_2s", "brier_2s", "ece_2s")

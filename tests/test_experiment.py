@@ -15,23 +15,9 @@ from ppl_ood.evaluation.rules import evaluate_at, sweep
 from ppl_ood.experiment import ExperimentConfig, list_experiments, load_experiment, reproduce
 from ppl_ood.experiment.run import Run
 from ppl_ood.experiment.tasks import read_result
+from ppl_ood.testing import TINY_RUN
 
-# Small enough for the test suite, large enough that every set has crashes and non-crashes.
-TINY = {
-    "motions": 48,
-    "predictor_epochs": 1,
-    "samples": 3,
-    "test_motions": 24,
-    "train_eval_motions": 12,
-    "nll_samples": 2,
-    "vae": {"epochs": 1},
-    "families": {"bootstrap": {"num_members": 2}},
-    "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4, "mode_steps": 10}},
-    "recon_images": 2,
-    "latent_images": 4,
-    "latent_samples": 3,
-    "drive_steps": 4,
-}
+TINY = TINY_RUN  # the tiny run of the contract kit
 
 
 @pytest.fixture(scope="module")
@@ -379,12 +365,15 @@ def test_the_device_check_compares_the_in_distribution_scores(tiny_run):
 
 
 def test_early_stopping_replayed_on_a_curve_says_what_a_smaller_patience_keeps(tiny_run):
-    from ppl_ood.experiment.report import kept_by_patience, kept_epoch
+    from ppl_ood.experiment.report import kept_by_patience, kept_epoch, patience_keeps_epoch
 
     curve = [5.0, 4.0, 4.5, 4.6, 3.0, 3.1, 3.2, 3.3]
     assert kept_epoch(curve, 2) == (2, 4)  # two epochs without a new best after epoch 2
     assert kept_epoch(curve, 3) == (5, 8)  # waits past the plateau, finds epoch 5
     assert kept_by_patience(curve, 3) == {"1": [2, 3], "2": [2, 4], "3": [5, 8]}
+    ensemble = {"members": [{"val_losses": curve, "best_epoch": 4},
+                            {"val_losses": [3.0, 2.0, 2.5], "best_epoch": 1}]}  # fmt: skip
+    assert patience_keeps_epoch(ensemble, 3) == {"1": False, "2": False, "3": True}
     _, out, report = tiny_run
     rec = report["training"]["seed_0/vae"]
     assert rec["epochs_after_best"] == rec["epochs_run"] - rec["best_epoch"]

@@ -181,6 +181,7 @@ def training_records(run: Run) -> dict[str, dict]:
                 "seconds_after_best": float(rec["seconds"]) * max(0, run_epochs - best)
                 / max(1, run_epochs),
                 "kept_epoch_by_patience": kept_by_patience(rec.get("val_losses") or []),
+                "patience_keeps_epoch": patience_keeps_epoch(rec),
             }
     return out
 
@@ -203,6 +204,20 @@ def kept_epoch(val_losses: list[float], patience: int) -> tuple[int, int]:
     return best_at + 1, len(val_losses)
 
 
+def patience_keeps_epoch(record: dict, most: int = 5) -> dict[str, bool]:
+    """``{patience: whether it keeps the recorded epoch}`` for patience 1..``most``.
+
+    An ensemble keeps its epochs only if every member does (each member stops on its own
+    curve); any other model, on its own curve.
+    """
+    parts = record.get("members") or [record]
+    curves = [(m.get("val_losses") or [], int(m.get("best_epoch", -1)) + 1) for m in parts]
+    return {
+        str(p): all(kept_epoch(c, p)[0] == best for c, best in curves if c)
+        for p in range(1, most + 1)
+    }
+
+
 def kept_by_patience(val_losses: list[float], most: int = 5) -> dict[str, list[int]]:
     """``{patience: [kept epoch, epochs run]}`` for patience 1..``most`` on a recorded curve."""
     return {str(p): list(kept_epoch(val_losses, p)) for p in range(1, most + 1)}
@@ -219,16 +234,15 @@ def _training_lines(training: dict[str, dict]) -> str:
     after_s = sum(v["seconds_after_best"] for v in training.values())
     total_s = sum(v["seconds"] for v in training.values())
     same = {  # the smallest patience that keeps every model's kept epoch (on these curves)
-        p: all(v["kept_epoch_by_patience"].get(str(p), [0])[0] == v["best_epoch"]
-               for v in training.values())
+        p: all(v["patience_keeps_epoch"].get(str(p), False) for v in training.values())
         for p in range(1, 6)
-    }  # fmt: skip
+    }
     smallest = min((p for p, ok in same.items() if ok), default=None)
     waste = (
         f"\n\nEpochs after the kept one (what early stopping threw away): {after} in all, about "
         f"{after_s:.0f} s of the {total_s:.0f} s of training; replayed on the recorded "
-        "validation curves, the smallest patience that keeps every model's epoch is "
-        f"{smallest}."
+        "validation curves (an ensemble's, member by member), the smallest patience that keeps "
+        f"every model's epoch is {smallest}."
     )
     return (
         "Training time recorded in each checkpoint (s; also when trained by `ppl-ood train`): "
