@@ -80,7 +80,7 @@ def test_a_tiny_reproduce_on_the_cluster_gives_the_metrics_of_a_local_run(cluste
             "recon_images": 2, "latent_images": 4, "latent_samples": 3,
             "drive_steps": 3}  # fmt: skip
     local_cfg = load_experiment("obstacles", "quick", tiny)
-    reproduce(local_cfg, tmp_path / "local", workers=1, progress=False)  # in-process: no spawns
+    reproduce(local_cfg, tmp_path / "local", workers=2, progress=False)
     ray_cfg = load_experiment("obstacles", "quick", {**tiny, "backend": "ray",
                                                       "ray_address": cluster})  # fmt: skip
     reproduce(ray_cfg, tmp_path / "ray", progress=False)
