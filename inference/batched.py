@@ -154,14 +154,14 @@ def predict_families(
         ``({name: MotionPredictions}, nll or None)``.
 
     Raises:
-        ValueError: As :func:`predict_motions`; for no family; for ``nll_samples`` with another
-            encoder, bf16 or K > S.
+        ValueError: As :func:`predict_motions`; for no family and no ``nll_samples``; for
+            ``nll_samples`` with another encoder, bf16 or K > S.
     """
     dev = resolve_device(device, "device")
     if dev.type != "cpu" and encoder == "mcmc":
         raise ValueError("device: the mcmc encoder runs on the CPU only; pass device cpu")
-    if not families:
-        raise ValueError("families: pass at least one trained family")
+    if not families and nll_samples is None:
+        raise ValueError("families: pass at least one trained family (or nll_samples)")
     precision = resolve_precision(precision, device_type=dev.type).value
     if nll_samples is not None and precision != Precision.FP32.value:
         raise ValueError("nll_samples: the NLL is computed in fp32; pass precision fp32")

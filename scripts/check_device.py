@@ -132,7 +132,6 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)
         record["bench"] = [bench("cpu", "fp32")]
         if cuda:
-            torch.set_num_threads(max(1, torch.get_num_threads()))
             record["bench"] += [bench("cuda", "fp32"), bench("cuda", "bf16")]
     text = json.dumps(record, indent=2)
     print(text)

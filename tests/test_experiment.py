@@ -365,12 +365,12 @@ def test_the_device_check_compares_the_in_distribution_scores(tiny_run):
 
 
 def test_early_stopping_replayed_on_a_curve_says_what_a_smaller_patience_keeps(tiny_run):
-    from ppl_ood.experiment.report import kept_by_patience, kept_epoch, patience_keeps_epoch
+    from ppl_ood.experiment.report import kept_epoch, patience_keeps_epoch
 
     curve = [5.0, 4.0, 4.5, 4.6, 3.0, 3.1, 3.2, 3.3]
     assert kept_epoch(curve, 2) == (2, 4)  # two epochs without a new best after epoch 2
     assert kept_epoch(curve, 3) == (5, 8)  # waits past the plateau, finds epoch 5
-    assert kept_by_patience(curve, 3) == {"1": [2, 3], "2": [2, 4], "3": [5, 8]}
+    assert kept_epoch(curve, 1) == (2, 3)
     ensemble = {"members": [{"val_losses": curve, "best_epoch": 4},
                             {"val_losses": [3.0, 2.0, 2.5], "best_epoch": 1}]}  # fmt: skip
     assert patience_keeps_epoch(ensemble, 3) == {"1": False, "2": False, "3": True}

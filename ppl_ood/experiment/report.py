@@ -180,7 +180,6 @@ def training_records(run: Run) -> dict[str, dict]:
                 "epochs_after_best": max(0, run_epochs - best),
                 "seconds_after_best": float(rec["seconds"]) * max(0, run_epochs - best)
                 / max(1, run_epochs),
-                "kept_epoch_by_patience": kept_by_patience(rec.get("val_losses") or []),
                 "patience_keeps_epoch": patience_keeps_epoch(rec),
             }
     return out
@@ -216,11 +215,6 @@ def patience_keeps_epoch(record: dict, most: int = 5) -> dict[str, bool]:
         str(p): all(kept_epoch(c, p)[0] == best for c, best in curves if c)
         for p in range(1, most + 1)
     }
-
-
-def kept_by_patience(val_losses: list[float], most: int = 5) -> dict[str, list[int]]:
-    """``{patience: [kept epoch, epochs run]}`` for patience 1..``most`` on a recorded curve."""
-    return {str(p): list(kept_epoch(val_losses, p)) for p in range(1, most + 1)}
 
 
 def _training_lines(training: dict[str, dict]) -> str:

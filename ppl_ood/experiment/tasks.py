@@ -297,9 +297,7 @@ def predict_group_task(spec: dict) -> dict:
 
     t0 = _start(first)
     vae = load_vae(first["vae"])
-    fams = {r["out"]: load_family(r["predictor"]) for r in rows}
-    if not fams:  # only the NLL is missing: the latents are drawn, no family is run
-        fams = {first["out"]: load_family(first["predictor"])}
+    fams = {r["out"]: load_family(r["predictor"]) for r in rows}  # none: only the NLL is missing
     m, stored = _motions(first)
     preds, nlls = predict_families(
         vae, fams, m.images, m.actions, encoder=first["encoder"], num_samples=first["samples"],

@@ -83,6 +83,10 @@ def test_the_nll_from_the_analogues_is_the_iwae_estimate(vae, motions):
     assert torch.allclose(
         shared.nll(1), -shared.log_weights[0].double().float(), rtol=1e-6, atol=1e-3
     )
+    # the NLL alone (a group whose rows are all done): no family runs
+    none, nll = predict_families(vae, {}, images, images.new_zeros(N, 16), num_samples=k,
+                                 batch=3, nll_samples=k)  # fmt: skip
+    assert none == {} and nll.shape == (N,) and np.isfinite(nll).all()
 
 
 def test_bad_analogues_are_refused_by_name(vae, motions):
