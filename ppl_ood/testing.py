@@ -39,6 +39,10 @@ TINY_NET = {
 #: Experiment overrides of a tiny run (``load_experiment(name, "quick", TINY_RUN)``): small
 #: enough for the test suite, large enough that every set has crashes and non-crashes. The
 #: experiment tests and ``scripts/check_device.py`` use it.
+#: The experiment the tiny runs use: the dense variant, where 40-50 % of motions crash within 2 s,
+#: so that a dozen motions per set hold crashes (in the paper's regime, 10-20 %, they may not).
+TINY_EXPERIMENT = "obstacles_dense"
+
 TINY_RUN = {
     "motions": 48,
     "predictor_epochs": 1,
@@ -286,6 +290,7 @@ def failing_task(out: str) -> None:
 
 __all__ = [
     "TINY_RUN",
+    "TINY_EXPERIMENT",
     "TINY_NET",
     "LinearGaussianDecoder",
     "check_encoder",

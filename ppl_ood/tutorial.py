@@ -86,7 +86,9 @@ TINY: dict[str, Any] = {
 ENV_SCALE = "PPL_OOD_TUTORIAL_SCALE"
 ENV_DIR = "PPL_OOD_TUTORIAL_DIR"
 #: The experiment and preset the tutorial's run is.
-EXPERIMENT, PRESET = "textures", "tutorial"
+#: The dense variant of textures (40-50 % of motions crash within 2 s): the environments the
+#: chapters' text and claims were written and checked in (docs/tutorial.md).
+EXPERIMENT, PRESET = "textures_dense", "tutorial"
 
 
 class ClaimFailed(AssertionError):

@@ -44,7 +44,7 @@ SCORES = ("auroc_2s", "brier_2s", "ece_2s")
 def _tiny_run(root: Path, device: str) -> dict:
     from ppl_ood.experiment import load_experiment, reproduce
 
-    cfg = load_experiment("textures", "quick", {**TINY, "device": device})
+    cfg = load_experiment("textures_dense", "quick", {**TINY, "device": device})
     return reproduce(cfg, root / device, workers=1, progress=False)
 
 

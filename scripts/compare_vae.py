@@ -28,7 +28,10 @@ from ppl_ood.experiment.compare_vae import SETTINGS, compare_vaes
 
 
 def _tiny_inputs(work: Path) -> dict:
-    """Tiny obstacles data and a 1-epoch judge, made through the CLI (the smoke test)."""
+    """Tiny obstacles data and a 1-epoch judge, made through the CLI (the smoke test).
+
+    The dense variant of obstacles, so that 48 motions hold crashes.
+    """
     cli = [sys.executable, "-m", "ppl_ood.cli"]
 
     def run(*args: str) -> None:
@@ -36,13 +39,13 @@ def _tiny_inputs(work: Path) -> dict:
 
     data = work / "data"
     for env in ("train", "test_cones"):
-        run("generate", "--scenario", "obstacles", "--env", env, "--motions", "48", "--out",
+        run("generate", "--scenario", "obstacles_dense", "--env", env, "--motions", "48", "--out",
             str(data))  # fmt: skip
-    train = [str(data / "obstacles" / "train.h5")]
+    train = [str(data / "obstacles_dense" / "train.h5")]
     run("train", "predictor", "--family", "deterministic", "--data", *train, "--epochs", "1",
         "--out", str(work / "judge"))  # fmt: skip
     return {"train": train, "judge": str(work / "judge"),
-            "test": [str(data / "obstacles" / "test_cones.h5")]}  # fmt: skip
+            "test": [str(data / "obstacles_dense" / "test_cones.h5")]}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

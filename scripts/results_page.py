@@ -251,7 +251,7 @@ def _tiny(work: Path) -> Path:
         "latent_samples": 2,
     }
     run = work / "textures-tiny"
-    reproduce(load_experiment("textures", "quick", tiny), run, workers=1, progress=False)
+    reproduce(load_experiment("textures_dense", "quick", tiny), run, workers=1, progress=False)
     return run
 
 

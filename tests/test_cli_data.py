@@ -57,17 +57,19 @@ def test_scenarios_lists_envs_with_descriptions(capsys):
         head = rows.index(f"{scenario}: {info['description']}")  # built-ins: no file shown
         for k, (env, text) in enumerate(info["envs"].items()):
             assert rows[head + 1 + k].split() == [env, *text.split()]
-    assert "12 environments in 3 scenarios" in out
+    assert "24 environments in 6 scenarios" in out
 
 
 def test_resolve_specs_all_and_names():
     pick = lambda s, e: [(x.scenario, x.name) for x in resolve_specs(s, e)]  # noqa: E731
-    assert len(pick("all", "all")) == 12
+    assert len(pick("all", "all")) == 24  # the three scenarios and their *_dense variants
     assert pick("textures", "all") == [
         ("textures", e)
         for e in ("test", "test_all", "test_dark_ceiling", "train_a", "train_b", "train_c")
     ]
-    assert pick("all", "train") == [("building", "train"), ("obstacles", "train")]
+    assert pick("all", "train") == [
+        (s, "train") for s in ("building", "building_dense", "obstacles", "obstacles_dense")
+    ]
     assert pick("obstacles", "test_cones") == [("obstacles", "test_cones")]
 
 

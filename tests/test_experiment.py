@@ -15,7 +15,7 @@ from ppl_ood.evaluation.rules import evaluate_at, sweep
 from ppl_ood.experiment import ExperimentConfig, list_experiments, load_experiment, reproduce
 from ppl_ood.experiment.run import Run
 from ppl_ood.experiment.tasks import read_result
-from ppl_ood.testing import TINY_RUN
+from ppl_ood.testing import TINY_EXPERIMENT, TINY_RUN
 
 TINY = TINY_RUN  # the tiny run of the contract kit
 
@@ -23,7 +23,7 @@ TINY = TINY_RUN  # the tiny run of the contract kit
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    cfg = load_experiment("obstacles", "quick", TINY)
+    cfg = load_experiment(TINY_EXPERIMENT, "quick", TINY)
     # A predictor trained beforehand by `ppl-ood train` with the same settings is this run's
     # checkpoint (the README says so): train one, then check that reproduce keeps it.
     run = Run(cfg, out)
@@ -93,7 +93,7 @@ def test_bad_settings_name_the_key(overrides, message):
 def test_precision_reaches_the_task_specs_only_when_bf16(tmp_path):
     """fp32 specs carry no key, so run folders made before the option still match."""
     for precision in ("fp32", "bf16"):
-        cfg = load_experiment("obstacles", "quick", {**TINY, "precision": precision})
+        cfg = load_experiment(TINY_EXPERIMENT, "quick", {**TINY, "precision": precision})
         run = Run(cfg, tmp_path / precision)
         spec = run._train_spec(0, "vae", 1)
         assert spec.get("precision") == (None if precision == "fp32" else "bf16")
@@ -108,6 +108,20 @@ def test_unknown_experiment_and_preset_list_the_valid_ones(tmp_path):
     bad.write_text("[experiment]\nname = 'x'\n[typo]\n")
     with pytest.raises(ValueError, match="unknown table"):
         load_experiment(bad, "quick")
+    bad.write_text("[experiment]\nextends = 'texturez'\n")
+    with pytest.raises(ValueError, match="extends.*'texturez'.*building, building_dense"):
+        load_experiment(bad, "quick")
+
+
+def test_extends_merges_over_a_builtin_experiment(tmp_path):
+    mine = tmp_path / "mine.toml"
+    mine.write_text("[experiment]\nextends = 'textures_dense'\nname = 'mine'\n"
+                    "[presets.quick]\nsamples = 7\n[vae]\nlatent_dim = 16\n")  # fmt: skip
+    cfg, base = load_experiment(mine, "quick"), load_experiment("textures", "quick")
+    assert (cfg.name, cfg.scenario, cfg.samples, cfg.vae["latent_dim"]) == (
+        "mine", "textures_dense", 7, 16)  # fmt: skip
+    assert (cfg.motions, cfg.families, cfg.test_envs) == (base.motions, base.families,
+                                                          base.test_envs)  # fmt: skip
 
 
 def test_run_folder_has_config_metrics_tables_and_every_figure(tiny_run):
@@ -230,7 +244,7 @@ def test_a_lost_prediction_is_redone_alone_and_identically(tiny_run):
 
 def test_a_folder_of_other_settings_is_refused(tiny_run, tmp_path):
     cfg, out, _ = tiny_run
-    other = load_experiment("obstacles", "quick", {**TINY, "samples": 4})
+    other = load_experiment(TINY_EXPERIMENT, "quick", {**TINY, "samples": 4})
     with pytest.raises(ValueError, match="samples"):
         reproduce(other, out, workers=1, progress=False)
 
@@ -317,7 +331,7 @@ def test_a_finished_run_is_extended_by_smc_rows_sharing_one_sampler_run(
     smc = {"families": ["deterministic", "bbb"], "motions": 12, "mode_steps": 5,
            "num_particles": 8}  # fmt: skip
     extended = load_experiment(
-        "obstacles", "quick", {**TINY, "encoders": {**TINY["encoders"], "smc": smc}}
+        TINY_EXPERIMENT, "quick", {**TINY, "encoders": {**TINY["encoders"], "smc": smc}}
     )
     monkeypatch.setattr(evaluate, "MIN_SUBSET_TABLE", 10)  # a table even for 12 motions
     report = reproduce(extended, folder, workers=1, progress=False)

@@ -79,9 +79,9 @@ def test_a_tiny_reproduce_on_the_cluster_gives_the_metrics_of_a_local_run(cluste
             "encoders": {"mcmc": {"motions": 1, "warmup_steps": 4, "mode_steps": 10}},
             "recon_images": 2, "latent_images": 4, "latent_samples": 3,
             "drive_steps": 3}  # fmt: skip
-    local_cfg = load_experiment("obstacles", "quick", tiny)
+    local_cfg = load_experiment("obstacles_dense", "quick", tiny)
     reproduce(local_cfg, tmp_path / "local", workers=2, progress=False)
-    ray_cfg = load_experiment("obstacles", "quick", {**tiny, "backend": "ray",
+    ray_cfg = load_experiment("obstacles_dense", "quick", {**tiny, "backend": "ray",
                                                       "ray_address": cluster})  # fmt: skip
     reproduce(ray_cfg, tmp_path / "ray", progress=False)
     assert _metrics(tmp_path / "ray") == _metrics(tmp_path / "local")

@@ -38,6 +38,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, default=1, help="training seeds 0..N-1 (default 1)")
     p.add_argument("--out", type=Path, default=None, help="run folder DIR")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument(
+        "--encoders",
+        default=None,
+        metavar="LIST",
+        help="comma-separated encoder posteriors to evaluate instead of the file's (e.g. "
+        "none,amortized,mcmc: the rows without the SMC ones)",
+    )
     p.add_argument("--list", action="store_true", help="list the builtin experiments and exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_scenarios_dir(p)
@@ -83,8 +90,13 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _overrides(args: argparse.Namespace) -> dict | None:
-    """The experiment settings the command line overrides (``--precision``, ``--backend``)."""
+    """The experiment settings the command line overrides (``--precision``, ``--encoders``, ...)."""
     out = {}
+    if args.encoders is not None:
+        names = [e.strip() for e in args.encoders.split(",") if e.strip()]
+        if not names:
+            raise ValueError("--encoders: give a comma-separated list, e.g. none,amortized")
+        out["encoders"] = names  # a list: the rows; unknown names are refused by the config
     if args.precision is not None:
         out["precision"] = args.precision
     if args.device is not None:

@@ -25,6 +25,7 @@ from ppl_ood.experiment.config import (
     ExperimentConfig,
     Preset,
     experiment_path,
+    list_experiments,
 )
 
 
@@ -71,6 +72,38 @@ def _merge_tables(doc: dict, preset_table: dict, path: Path, preset: str) -> dic
     return out
 
 
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        both = isinstance(v, dict) and isinstance(out.get(k), dict)
+        out[k] = _deep_merge(out[k], v) if both else v
+    return out
+
+
+def _read_doc(path: Path, chain: tuple[str, ...] = ()) -> dict:
+    """The file's TOML, merged over the builtin experiment its ``[experiment] extends`` names.
+
+    ``extends = "textures"`` starts from the builtin ``textures`` file: every table of this file
+    is merged into it key by key (a list replaces the inherited one), so a variant states only
+    what differs (the ``*_dense`` experiments are this file with another scenario).
+    """
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML ({e}); fix the file") from None
+    head = doc.get("experiment", {})
+    parent = head.get("extends") if isinstance(head, dict) else None
+    if parent is None:
+        return doc
+    if not isinstance(parent, str) or parent not in list_experiments():
+        raise unknown_name(f"{path} [experiment] extends", parent, list_experiments())
+    if parent in chain:
+        raise ValueError(f"{path} [experiment] extends: cycle {' -> '.join((*chain, parent))}")
+    base = _read_doc(experiment_path(parent), (*chain, parent))
+    head = {k: v for k, v in head.items() if k != "extends"}
+    return _deep_merge(base, {**doc, "experiment": head})
+
+
 def load_experiment(
     name: str | Path,
     preset: str = Preset.QUICK.value,
@@ -104,10 +137,7 @@ def load_experiment(
     from ppl_ood.registry import load_plugins
 
     path = experiment_path(name)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML ({e}); fix the file") from None
+    doc = _read_doc(path)
     unknown = sorted(set(doc) - {"experiment", "common", "presets", *TABLES})
     if unknown:
         raise ValueError(

@@ -9,6 +9,12 @@ Example (``--scenario``, ``--env`` and ``--scenarios-dir DIR`` choose environmen
 own scenario files are measured the same way)::
 
     python -m ppl_ood.sim.report --motions 10000 --seed 0 --timing 1000
+
+``--place-cones SHARE`` instead prints the cone layout that :func:`place_cones` chooses for one
+environment from the random controller's statistics alone (how ``obstacles/test_cones`` was
+made)::
+
+    python -m ppl_ood.sim.report --scenario obstacles --env test_cones --place-cones 0.3
 """
 
 from __future__ import annotations
@@ -20,9 +26,94 @@ import time
 import numpy as np
 
 from ppl_ood.config import unknown_name
-from ppl_ood.sim.car import HORIZON
+from ppl_ood.sim.car import CRASH_STEP_2S, HORIZON
 from ppl_ood.sim.scenarios import EnvSpec, get_env, list_scenarios
 from ppl_ood.sim.world import World, crash_rates
+
+#: Side of the floor cells that :func:`place_cones` counts (m).
+CONE_CELL = 0.5
+#: Least distance from a placed cone's cell centre to every obstacle (m), so the car can pass.
+CONE_GAP = 1.0
+
+
+def _with_cones(spec: EnvSpec, cones: list[list[float]]) -> EnvSpec:
+    d = spec.to_dict()
+    d["config"]["objects"] = [o for o in d["config"]["objects"] if o["kind"] != "cone"] + [
+        {"kind": "cone", "pose": c} for c in cones
+    ]
+    return EnvSpec.from_dict(d)
+
+
+def place_cones(
+    spec: EnvSpec,
+    target_share: float = 0.3,
+    max_cones: int = 60,
+    motions: int = 3000,
+    seed: int = 0,
+) -> dict:
+    """Cones where the random controller drives, until they cause ``target_share`` of crashes.
+
+    Starting from ``spec`` without its cones, one cone at a time goes on the free
+    :data:`CONE_CELL` cell (centre at least :data:`CONE_GAP` from every obstacle, cones
+    included) that the controller's motions crossed most within 2 s (the poses of steps
+    0..``CRASH_STEP_2S`` of ``motions`` chained motions, counted again after each cone), with a
+    seeded random yaw; it stops once cones cause more than ``target_share`` of the 2-s crashes
+    (:func:`crash_rates`, same motions and seed). Only the controller's data decide: no model
+    is involved.
+
+    Args:
+        spec: The environment; its other objects stay, its cones are replaced.
+        target_share: Stop when the cones' share of 2-s crashes exceeds this.
+        max_cones: Give up after this many cones.
+        motions: Motions per count and per crash-rate measurement.
+        seed: Seed of the controller and of the yaws.
+
+    Returns:
+        ``{"cones": [[x, y, yaw_deg], ...] (metres), "crash_rate_2s", "cone_share_2s"}``.
+
+    Raises:
+        ValueError: If ``target_share`` is not in (0, 1), or ``max_cones`` cones do not reach it.
+    """
+    if not 0.0 < target_share < 1.0:
+        raise ValueError(f"target_share: must be in (0, 1), got {target_share}")
+    rng = np.random.default_rng(seed)
+    cones: list[list[float]] = []
+    while len(cones) < max_cones:
+        cur = _with_cones(spec, cones)
+        with World(cur) as w:
+            lo, hi = (
+                np.asarray(cur.config["spawn"]).min(0)[:2],
+                np.asarray(cur.config["spawn"]).max(0)[2:],
+            )
+            nx, ny = (np.ceil((hi - lo) / CONE_CELL)).astype(int)
+            counts = np.zeros((nx, ny))
+            crng = np.random.default_rng(seed)
+            pose = None
+            for _ in range(motions):
+                if pose is None:
+                    pose = w.sample_free_pose(crng)
+                res = w.rollout(pose, crng.uniform(-1.0, 1.0, HORIZON))
+                ij = ((res.poses[: CRASH_STEP_2S + 1, :2] - lo) // CONE_CELL).astype(int)
+                ij = np.unique(ij[(ij >= 0).all(1) & (ij < [nx, ny]).all(1)], axis=0)
+                counts[ij[:, 0], ij[:, 1]] += 1
+                pose = None if res.crash_step >= 0 else res.end_pose
+            gx, gy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+            centres = lo + CONE_CELL * (np.stack([gx, gy], -1).reshape(-1, 2) + 0.5)
+            free = w.obstacles.exact_distance(centres) >= CONE_GAP
+        flat = np.where(free, counts.reshape(-1), -1.0)
+        k = int(np.argmax(flat))
+        if flat[k] <= 0:
+            break
+        yaw = float(rng.integers(-90, 91))
+        cones.append([round(float(centres[k, 0]), 3), round(float(centres[k, 1]), 3), yaw])
+        rates = crash_rates(_with_cones(spec, cones), motions, seed)
+        share = rates["crash_share_2s"].get("cone", 0.0)
+        if share > target_share:
+            return {"cones": cones, "crash_rate_2s": rates["crash_rate_2s"], "cone_share_2s": share}
+    raise ValueError(
+        f"max_cones: {len(cones)} cones did not cause {target_share:.0%} of the 2-s crashes; "
+        "raise --max-cones or lower the share"
+    )
 
 
 def motion_timing(spec: EnvSpec, motions: int = 1000, seed: int = 0, rounds: int = 3) -> dict:
@@ -89,6 +180,13 @@ def main(argv: list[str] | None = None) -> int:
         metavar="DIR",
         help="extra folder of scenario *.toml files (repeatable)",
     )
+    ap.add_argument(
+        "--place-cones",
+        type=float,
+        default=None,
+        metavar="SHARE",
+        help="print the cone layout place_cones chooses for --scenario/--env (one environment)",
+    )
     args = ap.parse_args(argv)
     if args.motions < 1:
         ap.error(f"--motions: must be a positive integer, got {args.motions}")
@@ -105,6 +203,16 @@ def main(argv: list[str] | None = None) -> int:
     if not chosen:
         valid = {e for sc, envs in table.items() if args.scenario in (None, sc) for e in envs}
         ap.error(str(unknown_name("--env", args.env, valid)))
+    if args.place_cones is not None:
+        if len(chosen) != 1:
+            ap.error("--place-cones: give one environment with --scenario and --env")
+        spec = get_env(*chosen[0], extra_dirs=args.scenarios_dir)
+        try:
+            out = place_cones(spec, args.place_cones, motions=args.motions, seed=args.seed)
+        except ValueError as e:
+            ap.error(f"--place-cones: {e}")
+        print(json.dumps(out), flush=True)
+        return 0
     for sc, e in chosen:
         spec = get_env(sc, e, extra_dirs=args.scenarios_dir)
         rec = {"scenario": sc, "env": e, **crash_rates(spec, args.motions, args.seed)}

@@ -33,7 +33,9 @@ an entry of ``textures``), ``objects`` (kinds and keys in :data:`OBJECT_KEYS`: `
 (name -> texture spec, see :mod:`ppl_ood.sim.textures`; ``wall`` and ``floor`` are required,
 ``ceiling`` defaults to plain light grey; more names can be used by walls and boxes),
 ``spawn`` (rectangles ``[x0, y0, x1, y1]`` where fresh poses are drawn; default: the walls'
-bounding box, so give it when that box is not all inside the building), ``clearance``,
+bounding box, so give it when that box is not all inside the building), ``scale`` (the plan's
+scale: wall points, object positions and spawn rectangles are multiplied by it; sizes, heights
+and textures are not), ``clearance``,
 ``wall_height``, ``wall_thickness``, ``description``. Lengths are metres, colours RGB 0-255.
 
 Merging: tables merge key by key (recursively); any other value, lists included, replaces the
@@ -145,6 +147,8 @@ ENV_KEYS = {
     "objects": "list of objects (see OBJECT_KEYS)",
     "textures": "table name -> texture spec; needs 'wall', 'floor'; 'ceiling' optional",
     "spawn": "list of [x0, y0, x1, y1] rectangles for free poses; default: the walls' bounds",
+    "scale": "plan scale: wall points, object positions and spawn rectangles are multiplied by "
+    "it (sizes, heights and textures are not), default 1.0, in [0.1, 10]",
 }
 """Keys of a resolved environment."""
 MERGE_KEYS = {"inherit", "add_walls", "add_objects"}
@@ -323,6 +327,9 @@ def validate_env(cfg: Any, where: str, key: str) -> dict:
     )
     out["wall_thickness"] = wt
     out["clearance"] = _num(cfg.get("clearance", 0.05), where, f"{key}.clearance", 0.0, 0.3)
+    # The plan scale is applied here and not stored: the resolved config holds metres, so
+    # validating a resolved config again (EnvSpec.from_dict) does not scale it twice.
+    sc = _num(cfg.get("scale", 1.0), where, f"{key}.scale", 0.1, 10.0)
     tex = cfg.get("textures", {})
     if not isinstance(tex, dict):
         raise _err(where, f"{key}.textures", f"expected a table of texture specs, got {tex!r}")
@@ -342,7 +349,7 @@ def validate_env(cfg: Any, where: str, key: str) -> dict:
         pts = w.get("points")
         if not isinstance(pts, list) or len(pts) < 2:
             raise _err(where, f"{kw}.points", "expected a list of >= 2 [x, y] points")
-        pts = [_vec(p, 2, where, f"{kw}.points[{j}]") for j, p in enumerate(pts)]
+        pts = [[sc * v for v in _vec(p, 2, where, f"{kw}.points[{j}]")] for j, p in enumerate(pts)]
         closed = w.get("closed", False)
         if not isinstance(closed, bool):
             raise _err(where, f"{kw}.closed", f"expected true or false, got {closed!r}")
@@ -362,6 +369,8 @@ def validate_env(cfg: Any, where: str, key: str) -> dict:
         _validate_object(o, where, f"{key}.objects[{i}]", out["textures"])
         for i, o in enumerate(objs)
     ]
+    for o in out["objects"]:
+        o["pose"] = [sc * o["pose"][0], sc * o["pose"][1], o["pose"][2]]
     xs = [p[0] for w in out["walls"] for p in w["points"]]
     ys = [p[1] for w in out["walls"] for p in w["points"]]
     box = [min(xs), min(ys), max(xs), max(ys)]  # what the walls enclose at most
@@ -379,7 +388,7 @@ def validate_env(cfg: Any, where: str, key: str) -> dict:
             raise _err(where, f"{key}.spawn", "expected a non-empty list of [x0, y0, x1, y1]")
         out["spawn"] = []
         for i, r in enumerate(spawn):
-            r = _vec(r, 4, where, f"{key}.spawn[{i}]")
+            r = [sc * v for v in _vec(r, 4, where, f"{key}.spawn[{i}]")]
             if r[2] <= r[0] or r[3] <= r[1]:
                 raise _err(where, f"{key}.spawn[{i}]", f"need x0 < x1 and y0 < y1, got {r}")
             if r[0] < box[0] or r[1] < box[1] or r[2] > box[2] or r[3] > box[3]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 
+import numpy as np
 import pytest
 
 from ppl_ood.config import UnknownNameError
@@ -38,11 +39,12 @@ def _no_user_env(monkeypatch):
 
 
 def test_builtin_scenarios():
-    assert list_scenarios() == {
+    envs = {
         "building": ["test", "train"],
         "obstacles": ["test_cones", "test_cones_sparse", "test_rearranged", "train"],
         "textures": ["test", "test_all", "test_dark_ceiling", "train_a", "train_b", "train_c"],
     }
+    assert list_scenarios() == envs | {f"{k}_dense": v for k, v in envs.items()}
     for sc, envs in list_scenarios().items():
         for i, e in enumerate(envs):
             spec = get_env(sc, e)
@@ -82,18 +84,42 @@ def test_texture_test_sets_change_what_they_say():
     assert all(tex["test"]["ceiling"] == t["ceiling"] for t in trained)  # the training ceiling
 
 
-def test_cones_cause_a_real_share_of_the_crashes_where_the_car_drives():
-    """Decided from crash attribution of the random controller, before any model (issue 10)."""
+def test_the_papers_regime_crash_rates_and_cone_share():
+    """Every default environment crashes within 2 s in 10-20 % of motions (issue 21), and cones
+    cause >= 25 % of the 2-s crashes of test_cones: the statistic docs/data.md reports (10,000
+    chained motions of the random controller, seed 0), decided before any model was trained."""
     from ppl_ood.sim.world import crash_rates
 
-    dense = crash_rates(get_env("obstacles", "test_cones"), motions=2000, seed=3)
-    sparse = crash_rates(get_env("obstacles", "test_cones_sparse"), motions=2000, seed=3)
-    assert dense["crash_share_2s"]["cone"] >= 0.25  # measured 0.30 on 5,000 motions, seed 1
-    assert sparse["crash_share_2s"]["cone"] < dense["crash_share_2s"]["cone"]
+    rates = {}
+    for sc, env in [("textures", "train_a"), ("building", "train"), ("building", "test")] + [
+        ("obstacles", e) for e in ("train", "test_rearranged", "test_cones", "test_cones_sparse")
+    ]:  # the textures environments share one geometry (test above), so one stands for all
+        rates[env if sc == "obstacles" else f"{sc}/{env}"] = r = crash_rates(
+            get_env(sc, env), motions=10000, seed=0
+        )
+        assert 0.10 <= r["crash_rate_2s"] <= 0.20, (sc, env, r["crash_rate_2s"])
+    cones = rates["test_cones"]["crash_share_2s"]["cone"]
+    assert cones >= 0.25  # measured 0.283
+    assert rates["test_cones_sparse"]["crash_share_2s"]["cone"] < cones
+
+
+def test_dense_variants_are_the_earlier_environments_and_the_default_is_scaled():
+    """`*_dense` keeps the earlier plans; the default draws the same plan `scale` times larger."""
+    for sc, env, scale in [("textures", "test", 2.25), ("building", "test", 2.5),
+                           ("obstacles", "test_rearranged", 2.0)]:  # fmt: skip
+        big, dense = get_env(sc, env).config, get_env(f"{sc}_dense", env).config
+        assert big["textures"] == dense["textures"]
+        for a, b in zip(big["walls"], dense["walls"], strict=True):
+            assert np.allclose(a["points"], scale * np.asarray(b["points"]))
+        for a, b in zip(big["objects"], dense["objects"], strict=True):
+            assert np.allclose(a["pose"], np.asarray(b["pose"]) * [scale, scale, 1.0])
+            assert {k: v for k, v in a.items() if k != "pose"} == {
+                k: v for k, v in b.items() if k != "pose"
+            }  # sizes, colours and textures are not scaled
 
 
 def test_unknown_names_list_valid_ones():
-    with pytest.raises(UnknownNameError, match="scenario.*'nope'.*building, obstacles, textures"):
+    with pytest.raises(UnknownNameError, match="scenario.*'nope'.*building, building_dense, obst"):
         get_env("nope", "train")
     with pytest.raises(UnknownNameError, match="'trian'.*test, test_all, .*train_a, train_b"):
         get_env("textures", "trian")
@@ -171,6 +197,19 @@ def test_malformed_names_file_and_key(tmp_path, old, new, key):
         list_scenarios(extra_dirs=[tmp_path])
     msg = str(ei.value)
     assert str(f) in msg and repr(key) in msg, msg
+
+
+def test_scale_multiplies_positions_not_sizes_and_is_checked(tmp_path):
+    text = USER_TOML.format(name="big")
+    _write(tmp_path, "big", text.replace("[env.one]", "[env.one]\nscale = 2.0", 1))
+    one, two = (get_env("big", e, extra_dirs=[tmp_path]).config for e in ("one", "two"))
+    assert one["objects"][0]["pose"][:2] == [6.0, 5.0]  # the cone at [3, 2.5], scaled
+    assert two["objects"][1]["pose"][:2] == [3.0, 3.0]  # two inherits the scale, with its table
+    spec = get_env("big", "one", extra_dirs=[tmp_path])
+    assert EnvSpec.from_dict(spec.to_dict()) == spec  # resolved configs are not scaled twice
+    _write(tmp_path, "big", text.replace("[env.one]", "[env.one]\nscale = 0.0", 1))
+    with pytest.raises(ScenarioError, match=r"env\.one\.scale"):
+        list_scenarios(extra_dirs=[tmp_path])
 
 
 def test_toml_syntax_error_names_file(tmp_path):
