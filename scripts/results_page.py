@@ -117,59 +117,163 @@ def _smc_effect(metrics: dict) -> list[str]:
 ALIKE_POINTS = 5.0
 
 
-def _means(table: dict | None) -> dict[str, float]:
+def _means(table: dict | None, keep: list[int] | None = None) -> dict[str, float]:
+    """Method -> mean crashes averted over the levels ``keep`` (default all 50-90 %)."""
     if not table:
         return {}
-    return {r["method"]: sum(r["averted"]) / len(r["averted"]) for r in table["rows"]}
+    out = {}
+    for r in table["rows"]:
+        idx = range(len(r["averted"])) if keep is None else keep
+        vals = [r["averted"][i] for i in idx]
+        if vals:
+            out[r["method"]] = sum(vals) / len(vals)
+    return out
+
+
+def _risk_averse_levels(table: dict, methods: list[str]) -> list[int]:
+    """The levels at which every one of ``methods`` is reached with beta >= 0 in every seed.
+
+    A rule without a risk reading (NLL: ``below_zero`` None) does not restrict them.
+    """
+    rows = {r["method"]: r for r in table["rows"]}
+    n = len(table["columns"])
+    return [
+        i
+        for i in range(n)
+        if all(not ((rows[m].get("below_zero") or [0] * n)[i]) for m in methods if m in rows)
+    ]
+
+
+def _levels_text(table: dict, keep: list[int]) -> str:
+    return "/".join(table["columns"][i].rstrip("%") for i in keep) + " %" if keep else "none"
+
+
+def _claim_checks(m: dict[str, float], eval_set: str) -> list[tuple[str, str, bool]]:
+    """(claim, measured text, holds) for each of the paper's claims these means can judge."""
+    out = []
+    if eval_set == "train":
+        preds = {k: v for k, v in m.items() if "NLL" not in k}
+        if len(preds) >= 2:
+            spread = max(preds.values()) - min(preds.values())
+            out.append(
+                (
+                    "methods alike on training environments",
+                    f"spread {spread:.1f} points",
+                    spread <= ALIKE_POINTS,
+                )
+            )
+        return out
+    diffs = {f: m[f + " + VAE"] - m[f] for f in m if f + " + VAE" in m}
+    if diffs:
+        text = ", ".join(f"{f} {v:+.1f}" for f, v in diffs.items())
+        out.append(("family + VAE >= family", text, all(v >= 0 for v in diffs.values())))
+    vae_rows = [v for k, v in m.items() if k.endswith(" + VAE")]
+    if "NLL" in m and vae_rows:
+        out.append(
+            (
+                "NLL alone is poor (below every + VAE row)",
+                f"NLL {m['NLL']:.1f}, lowest + VAE {min(vae_rows):.1f}",
+                m["NLL"] < min(vae_rows),
+            )
+        )
+    if "Deterministic + NLL" in m and "Deterministic" in m:
+        a, b = m["Deterministic + NLL"], m["Deterministic"]
+        out.append(("Deterministic + NLL <= Deterministic", f"{a:.1f} vs {b:.1f}", a <= b + 1e-9))
+    return out
+
+
+def _claim_methods(claim: str, table: dict) -> list[str]:
+    names = [r["method"] for r in table["rows"]]
+    if claim.startswith("methods alike"):
+        return [k for k in names if "NLL" not in k]
+    if claim.startswith("family + VAE"):
+        return [k for k in names if k.endswith(" + VAE") or k + " + VAE" in names]
+    if claim.startswith("NLL alone"):
+        return [k for k in names if k.endswith(" + VAE")]
+    return ["Deterministic + NLL", "Deterministic"]
 
 
 def _claims(metrics: dict) -> list[str]:
-    """The paper's claims, each with what this run measured and whether it holds.
+    """The paper's claims, each with what this run measured and whether it holds, two ways.
 
-    Numbers are crashes averted (%), averaged over the 50-90 % autonomy levels (and over
-    seeds, as in the tables). The claims [V]: every family + VAE >= itself out of distribution
-    (on the unfamiliar textures; on the crashes unfamiliar objects caused); NLL alone is poor
-    (below every family + VAE); Deterministic + NLL <= Deterministic; the methods are alike on
-    the training environments (spread <= ALIKE_POINTS).
+    Numbers are crashes averted (%), averaged over autonomy levels (and over seeds, as in the
+    tables). *Whole curve*: over the 50-90 % levels. *Where beta >= 0*: only over the levels at
+    which every row the claim compares is reached with beta >= 0 in every seed (the rule is
+    risk-averse there, where the paper makes its claim); "not testable" when there is none.
+    The claims [V]: every family + VAE >= itself out of distribution (on the unfamiliar
+    textures; on the crashes unfamiliar objects caused); NLL alone is poor (below every family +
+    VAE); Deterministic + NLL <= Deterministic; the methods are alike on the training
+    environments (spread <= ALIKE_POINTS).
     """
-    rows = ["| claim | set | measured (mean over 50-90 %) | holds |", "|:--|:--|:--|:--|"]
+    rows = [
+        "| claim | set | whole curve: measured (mean over 50-90 %) | holds | where beta >= 0: "
+        "levels, measured | holds |",
+        "|:--|:--|:--|:--|:--|:--|",
+    ]
+    for rec in claim_records(metrics):
+        rows.append(
+            f"| {rec['claim']} | {rec['where']} | {rec['whole_text']} | "
+            f"{'yes' if rec['whole'] else 'no'} | {rec['levels']}: {rec['averse_text']} | "
+            f"{_verdict(rec['averse'])} |"
+        )
+    return rows if len(rows) > 2 else []
+
+
+def _verdict(v: bool | None) -> str:
+    return "not testable" if v is None else ("yes" if v else "no")
+
+
+def claim_records(metrics: dict) -> list[dict]:
+    """Every claim of :func:`_claims` as a record: claim, set, both readings and verdicts."""
+    out = []
     for eval_set, d in metrics["sets"].items():
         parts = [("all crashes", d.get("table"))]
         if d.get("by_cause"):
             parts.append(("unfamiliar-object crashes", d["by_cause"]["unfamiliar"]["table"]))
         for what, table in parts:
-            m = _means(table)
-            if not m:
+            if not table:
                 continue
-            where = f"`{eval_set}`, {what}"
-            if eval_set == "train":
-                preds = {k: v for k, v in m.items() if "NLL" not in k}
-                spread = max(preds.values()) - min(preds.values())
-                rows.append(
-                    f"| methods alike on training environments | {where} | spread "
-                    f"{spread:.1f} points | {'yes' if spread <= ALIKE_POINTS else 'no'} |"
+            whole = _claim_checks(_means(table), eval_set)
+            for claim, text, holds in whole:
+                keep = _risk_averse_levels(table, _claim_methods(claim, table))
+                averse = [c for c in _claim_checks(_means(table, keep), eval_set) if c[0] == claim]
+                out.append(
+                    {
+                        "claim": claim,
+                        "set": eval_set,
+                        "crashes": what,
+                        "where": f"`{eval_set}`, {what}",
+                        "whole_text": text,
+                        "whole": holds,
+                        "levels": _levels_text(table, keep),
+                        "averse_text": averse[0][1] if keep and averse else "",
+                        "averse": (averse[0][2] if averse else None) if keep else None,
+                    }
                 )
+    return out
+
+
+def lead_table(named: list[tuple[str, dict]]) -> list[str]:
+    """One row per claim, run and set: the verdict where beta >= 0 first, then the whole curve.
+
+    ``named``: (run label, its metrics.json) pairs. The page opens with it.
+    """
+    lines = [
+        "| claim | run | set, crashes | where beta >= 0 (levels) | whole curve (50-90 %) |",
+        "|:--|:--|:--|:--|:--|",
+    ]
+    recs = [(label, r) for label, m in named for r in claim_records(m)]
+    for claim in dict.fromkeys(r["claim"] for _, r in recs):
+        for label, r in recs:
+            if r["claim"] != claim:
                 continue
-            diffs = {f: m[f + " + VAE"] - m[f] for f in m if f + " + VAE" in m}
-            if diffs:
-                ok = all(v >= 0 for v in diffs.values())
-                text = ", ".join(f"{f} {v:+.1f}" for f, v in diffs.items())
-                verdict = "yes" if ok else "no"
-                rows.append(f"| family + VAE >= family | {where} | {text} | {verdict} |")
-            vae_rows = [v for k, v in m.items() if k.endswith(" + VAE")]
-            if "NLL" in m and vae_rows:
-                ok = m["NLL"] < min(vae_rows)
-                rows.append(
-                    f"| NLL alone is poor (below every + VAE row) | {where} | NLL {m['NLL']:.1f}, "
-                    f"lowest + VAE {min(vae_rows):.1f} | {'yes' if ok else 'no'} |"
-                )
-            if "Deterministic + NLL" in m and "Deterministic" in m:
-                a, b = m["Deterministic + NLL"], m["Deterministic"]
-                rows.append(
-                    f"| Deterministic + NLL <= Deterministic | {where} | {a:.1f} vs {b:.1f} | "
-                    f"{'yes' if a <= b + 1e-9 else 'no'} |"
-                )
-    return rows if len(rows) > 2 else []
+            averse = _verdict(r["averse"])
+            if r["averse"] is not None:
+                averse += f" ({r['levels']})"
+            lines.append(
+                f"| {claim} | {label} | {r['where']} | {averse} | {_verdict(r['whole'])} |"
+            )
+    return lines if len(lines) > 2 else []
 
 
 def build_page(runs: list[Path], out: Path, notes: Path | None = None) -> str:
@@ -189,6 +293,18 @@ def build_page(runs: list[Path], out: Path, notes: Path | None = None) -> str:
         "simulated textures and obstacles experiments the paper gives only curves "
         "(Figs. 4 and 6).\n",
     ]
+    named = [(run.name, json.loads((run / "metrics.json").read_text())) for run in runs]
+    lead = lead_table(named)
+    if lead:
+        parts.append("## What holds, per claim\n")
+        parts.append(
+            "Each of the paper's claims on each run and set, judged first where the rule is "
+            "risk-averse (the autonomy levels at which every row the claim compares is reached "
+            "with beta >= 0 in every seed: where the paper makes the claim) and then on the "
+            "whole 50-90 % range, beta < 0 included. The numbers behind each verdict are in "
+            "the run's section below.\n"
+        )
+        parts.append("\n".join(lead) + "\n")
     if notes is not None:
         parts.append(notes.read_text())
     for run in runs:

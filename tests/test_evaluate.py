@@ -424,3 +424,54 @@ def test_evaluate_at_mean_ties_do_not_let_the_labels_choose():
     assert best.averted.tolist() == [0.5] and mean.averted.tolist() == [0.25]
     with pytest.raises(ValueError, match="ties"):
         evaluate_at("deterministic+nll", betas, y, ties="worst", ttc_mean=mu, nll=nll2)
+
+
+# ----------------------------------------------------------------------------- beta < 0 (issue 21)
+@pytest.mark.parametrize("name", ["uncertainty", "deterministic", "deterministic+nll"])
+def test_neutral_point_is_the_rule_at_beta_zero_and_levels_beyond_it_need_beta_below_zero(name):
+    y, x = synthetic(400, seed=21, crash_rate=0.15)
+    rule = get_rule(name)
+    curve = sweep(name, y, **inputs_for(name, x))
+    mask = rule.intervene(rule.neutral, **inputs_for(name, x))  # the rule applied at beta = 0
+    assert curve.neutral == pytest.approx((1 - mask.mean(), (mask & y).sum() / y.sum()))
+    assert curve.neutral[0] == pytest.approx(np.mean(x["ttc_mean"] >= THRESHOLD_S))
+    levels = np.linspace(0.05, 0.95, 19)
+    beta = curve.thresholds_at(levels)[:, rule.risk_column]
+    far = np.abs(levels - curve.neutral[0]) > 0.02  # away from the point itself
+    assert np.all((beta[far] < 0) == (levels[far] > curve.neutral[0]))
+    # at an operating point the thresholds are its own, and applying them gives its point back
+    k = len(curve.autonomy) // 2
+    at = curve.thresholds_at(curve.autonomy[k])
+    np.testing.assert_array_equal(at[0], curve.betas[k])
+    assert sweep("nll", y, nll=x["nll"]).neutral is None  # no risk reading for the NLL
+
+
+def test_footnote_autonomy_is_the_share_of_interventions_that_were_needed():
+    y, x = synthetic(300, seed=4, crash_rate=0.2)
+    curve = sweep("uncertainty", y, ttc_mean=x["ttc_mean"], ttc_std=x["ttc_std"])
+    k = len(curve.autonomy) // 3
+    mask = get_rule("uncertainty").intervene(curve.betas[k, 0], ttc_mean=x["ttc_mean"],
+                                             ttc_std=x["ttc_std"])  # fmt: skip
+    tp, fp = (mask & y).sum(), (mask & ~y).sum()
+    assert curve.footnote_autonomy()[k] == pytest.approx(1 - fp / (fp + tp))
+    assert curve.footnote_autonomy()[-1] == 1.0  # never intervening: nothing unnecessary
+    assert curve.footnote_autonomy()[0] == pytest.approx(y.mean())  # always: the crash rate
+
+
+def test_table_marks_cells_reached_below_zero_and_ends_with_the_random_rule():
+    from ppl_ood.evaluation.tables import BELOW_ZERO_ALL, RANDOM_ROW, thresholds_markdown
+
+    y, x = synthetic(500, seed=8, crash_rate=0.15)
+    curve = sweep("uncertainty", y, ttc_mean=x["ttc_mean"], ttc_std=x["ttc_std"])
+    table = averted_table({"BBB": curve})
+    row = table["rows"][0]
+    below = [lv > curve.neutral[0] for lv in AUTONOMY_LEVELS]
+    assert [bool(k) for k in row["below_zero"]] == below and any(below) and not all(below)
+    md = table_markdown(table).splitlines()
+    cells = md[2].split(" | ")[1:]
+    assert [BELOW_ZERO_ALL in c for c in cells] == below
+    assert md[3] == f"| *{RANDOM_ROW}* | *50.0* | *40.0* | *30.0* | *20.0* | *10.0* |"
+    th = thresholds_markdown(table).splitlines()
+    assert th[0].endswith("| beta = 0 point |") and "% autonomy" in th[2]
+    assert table_csv(table).splitlines()[-1].startswith(RANDOM_ROW)
+    json.dumps(table, allow_nan=False)

@@ -75,6 +75,24 @@ def test_curves_figure_styles(curves):
     assert fig.axes[0].get_xlim() == (0.0, 1.0)
 
 
+def test_curves_figure_marks_beta_zero_and_draws_the_footnote_reading(curves, tmp_path):
+    fig = plots.curves_figure(curves)
+    lines = fig.axes[0].get_lines()
+    dots = [ln for ln in lines if ln.get_marker() == "o"]
+    assert len(dots) == len(curves) - 1  # every curve but the NLL's has a beta = 0 point
+    assert any(ln.get_label().startswith("beta = 0") for ln in dots)
+    bbb = curves["BBB"]
+    assert any(np.allclose(ln.get_xdata(), [bbb.neutral[0]]) for ln in dots)
+    dicts = {k: c.to_dict() for k, c in curves.items()}
+    foot = plots.curves_figure(dicts, x_axis="footnote")
+    check_png(foot, tmp_path / "f.png")
+    byname = {ln.get_label(): ln for ln in foot.axes[0].get_lines()}
+    np.testing.assert_allclose(byname["BBB"].get_xdata(), bbb.footnote_autonomy())
+    rnd = byname["random (C / N)"].get_xdata()
+    assert np.allclose(rnd, bbb.n_crashes / bbb.n_motions)
+    assert "FP / (FP + TP)" in foot.axes[0].get_xlabel()
+
+
 def test_family_key():
     assert plots.family_key("BBB + VAE") == plots.family_key("bbb_vae") == "bbb"
     assert plots.family_key("Concrete Dropout + VAE") == "concrete_dropout"

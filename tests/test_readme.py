@@ -1,6 +1,8 @@
 """The README and the docs pages say what is true: their examples run and their links resolve.
 
-- every ```python block of the README's "How to add ..." section runs in a fresh interpreter;
+- every ```python block of docs/extending.md's "How to add ..." section runs in a fresh
+  interpreter;
+- the README stays a front page (at most 8 KB);
 - every relative link ``](path)`` of README.md and docs/*.md names an existing file;
 - the README names the two commands, and CI (``.ci/run``) runs ``make test``;
 - the scenario file of docs/data.md is the one that tests/test_cli_data.py generates from.
@@ -19,7 +21,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
+EXTENDING = ROOT / "docs" / "extending.md"
 PLUGIN_HEADING = "## How to add a family / encoder / likelihood / rule"
+#: The README is the front page a newcomer reads in five minutes; details go to docs/.
+README_MAX_BYTES = 8 * 1024
 
 FENCE = re.compile(r"^```([\w+-]*)[^\n]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
 LINK = re.compile(r"\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
@@ -31,7 +36,7 @@ def section(text: str, heading: str) -> str:
     level = len(heading) - len(heading.lstrip("#"))
     start = next((i for i, line in enumerate(lines) if line.rstrip() == heading), None)
     if start is None:
-        raise AssertionError(f"README.md has no section headed {heading!r}")
+        raise AssertionError(f"the page has no section headed {heading!r}")
     out = []
     in_fence = False
     for line in lines[start + 1 :]:
@@ -50,8 +55,8 @@ def code_blocks(text: str, lang: str) -> list[str]:
 
 
 def plugin_blocks() -> list[str]:
-    blocks = code_blocks(section(README.read_text(), PLUGIN_HEADING), "python")
-    assert blocks, f"the README section {PLUGIN_HEADING!r} has no ```python blocks"
+    blocks = code_blocks(section(EXTENDING.read_text(), PLUGIN_HEADING), "python")
+    assert blocks, f"the docs/extending.md section {PLUGIN_HEADING!r} has no ```python blocks"
     return blocks
 
 
@@ -76,7 +81,7 @@ def test_plugin_block_runs(index, tmp_path):
         timeout=120,
     )
     assert proc.returncode == 0, (
-        f"README block {index} failed (exit {proc.returncode}):\n{blocks[index]}\n"
+        f"docs/extending.md block {index} failed (exit {proc.returncode}):\n{blocks[index]}\n"
         f"--- stdout\n{proc.stdout[-3000:]}\n--- stderr\n{proc.stderr[-3000:]}"
     )
 
@@ -108,6 +113,13 @@ def test_relative_links_resolve(page):
 def test_link_helper():
     text = "[a](docs/x.md#y) [b](https://e.org) [c](#z) ![d](img.png)\n```\n[e](no.md)\n```\n"
     assert relative_links(text) == ["docs/x.md", "img.png"]
+
+
+def test_readme_is_a_front_page():
+    size = len(README.read_bytes())
+    assert size <= README_MAX_BYTES, (
+        f"README.md is {size} bytes; keep it under {README_MAX_BYTES} (move details to docs/)"
+    )
 
 
 def test_readme_names_the_two_commands_and_ci_runs_make_test():

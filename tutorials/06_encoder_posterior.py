@@ -103,7 +103,7 @@ tut.show(fig, "latent_draws")
 # their own region. The SMC estimate of log p(x*) is far above the IWAE bound computed with
 # the amortized q (the gaps are printed below): q puts its draws far from where the
 # posterior's mass is. What a better p(z | x*) does to the crash predictions was measured in
-# the converged experiments (docs/results.md, the SMC tables): a little better than q on
+# the converged experiments (docs/results_dense.md, the SMC tables): a little better than q on
 # unfamiliar inputs, not a cure.
 
 # %%

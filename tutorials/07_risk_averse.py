@@ -80,7 +80,7 @@ for s in ("test_dark_ceiling", TRAIN_SET):
 # The NLL alone averts fewer than any predictor, with or without the VAE. In the training
 # environments the predictors are alike. These are the paper's findings (Sec. V-A) at the
 # tutorial's scale, one seed; trained to convergence the gain under the ceiling vanishes
-# (docs/results.md, `converged`).
+# (docs/results_dense.md, `converged`).
 
 # %%
 dark = band["test_dark_ceiling"]

@@ -8,7 +8,16 @@ r"""Crashes averted vs autonomy: the curve of a decision rule and its exact swee
     \mathrm{averted}(\beta) = \frac{|I(\beta) \cap \mathrm{crash}|}{C} = \mathrm{TPR}.
 
 (The paper's footnote writes the time not autonomous as "FPR = FP/(FP+TP)"; we follow its text
-and the design: autonomy is the fraction of motions without intervention, 1 - (TP+FP)/N.)
+and the design: autonomy is the fraction of motions without intervention, 1 - (TP+FP)/N. The
+footnote's reading, 1 - FP/(FP+TP) = TP/(TP+FP), the share of interventions that were needed,
+is :meth:`Curve.footnote_autonomy`; the report draws it as a second figure per set.)
+
+**Where the rule is risk-averse.** The rule :math:`\mu - \beta\sigma < 2` is risk-averse only
+at :math:`\beta \ge 0`; at :math:`\beta < 0` it reads :math:`\mu + |\beta|\sigma < 2`, and
+more spread makes the car drive on. :meth:`Curve.thresholds_at` gives the thresholds that reach
+each autonomy level, and ``Curve.neutral`` the operating point at the rule's risk-neutral
+setting (``beta = 0``: the mean alone decides), so a table or figure can say which of its
+points lie at :math:`\beta < 0`.
 
 **The sweep is exact.** Every scalar rule is "intervene iff :math:`\beta > b_i`" (or
 :math:`\beta < b_i`) for a break-even value :math:`b_i` per motion: :math:`b_i = (\mu_i - 2) /
@@ -60,6 +69,9 @@ class Curve:
         beta_names: The P threshold names, e.g. ``("beta",)`` or ``("beta_mu", "beta_nll")``.
         n_motions: N, the motions evaluated.
         n_crashes: C, those that crash within 2 s.
+        neutral: ``(autonomy, averted)`` at the rule's risk-neutral thresholds
+            (:attr:`ppl_ood.evaluation.rules.DecisionRule.neutral`, ``beta = 0``), or None for
+            a rule without one (NLL).
     """
 
     rule: str
@@ -69,6 +81,45 @@ class Curve:
     beta_names: tuple[str, ...]
     n_motions: int
     n_crashes: int
+    neutral: tuple[float, float] | None = None
+
+    def thresholds_at(self, levels: Sequence[float] | float = AUTONOMY_LEVELS) -> np.ndarray:
+        """The thresholds that reach each autonomy level: (L, P), one column per beta name.
+
+        A level between two operating points is reached by mixing their two rules
+        (:meth:`averted_at`); its thresholds are interpolated linearly in autonomy between
+        theirs (where one is infinite, the finite one; at an operating point, its own). For a
+        rule whose larger beta means more interventions this is monotone, so the sign of a
+        level's beta says on which side of the ``beta = 0`` point it lies.
+
+        Args:
+            levels: (L,) autonomy levels inside the curve's range.
+
+        Returns:
+            (L, P) float array (infinite only where both neighbours are).
+        """
+        lv = np.atleast_1d(np.asarray(levels, dtype=np.float64))
+        self.averted_at(lv)  # the same range checks
+        k = np.clip(np.searchsorted(self.autonomy, lv, side="right") - 1, 0, len(self.autonomy) - 1)
+        k1 = np.minimum(k + 1, len(self.autonomy) - 1)
+        a0, a1 = self.autonomy[k], self.autonomy[k1]
+        w = np.where(a1 > a0, (lv - a0) / np.where(a1 > a0, a1 - a0, 1.0), 0.0)[:, None]
+        b0, b1 = self.betas[k], self.betas[k1]  # (L, P)
+        with np.errstate(invalid="ignore"):
+            mix = (1 - w) * b0 + w * b1
+        out = np.where(np.isfinite(b0) & np.isfinite(b1), mix, np.where(np.isfinite(b0), b0, b1))
+        return np.where(w == 0, b0, np.where(w == 1, b1, out))
+
+    def footnote_autonomy(self) -> np.ndarray:
+        """(K,) the paper's footnote reading of autonomy: 1 - FP / (FP + TP) = TP / (TP + FP).
+
+        The share of a point's interventions that were needed (a crash followed); 1 where the
+        rule never intervenes (no intervention was unnecessary).
+        """
+        inter = (1.0 - self.autonomy) * self.n_motions  # TP + FP
+        tp = self.averted * self.n_crashes
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(inter > 0.5, tp / np.maximum(inter, 1e-12), 1.0)
 
     def averted_at(self, levels: Sequence[float] | float = AUTONOMY_LEVELS) -> np.ndarray:
         """Crashes averted at the given autonomy levels, linear between operating points.
@@ -98,6 +149,7 @@ class Curve:
             "beta_names": list(self.beta_names),
             "n_motions": self.n_motions,
             "n_crashes": self.n_crashes,
+            "neutral": None if self.neutral is None else [float(v) for v in self.neutral],
         }
 
     @classmethod
@@ -113,6 +165,7 @@ class Curve:
             beta_names=names,
             n_motions=int(d["n_motions"]),
             n_crashes=int(d["n_crashes"]),
+            neutral=None if d.get("neutral") is None else tuple(float(v) for v in d["neutral"]),
         )
 
 

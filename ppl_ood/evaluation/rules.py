@@ -32,6 +32,7 @@ test set: sweep on the selection data, then :func:`evaluate_at` on the test data
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import ClassVar
 
@@ -66,6 +67,12 @@ class DecisionRule:
     consumes: ClassVar[tuple[str, ...]]
     beta_names: ClassVar[tuple[str, ...]] = ("beta",)
     increasing: ClassVar[bool] = True
+    #: The index of the threshold whose sign says whether the rule is risk-averse (>= 0) at a
+    #: point; None for a rule without that reading (NLL).
+    risk_column: ClassVar[int | None] = None
+    #: The risk-neutral thresholds (the mean alone decides: ``beta = 0``), where the curve's
+    #: ``neutral`` point is measured; None for a rule without one.
+    neutral: ClassVar[tuple[float, ...] | None] = None
 
     def __init__(self, threshold: float = THRESHOLD_S) -> None:
         self.threshold = float(threshold)
@@ -144,9 +151,18 @@ class DecisionRule:
         x = self.inputs(inputs, len(y))
         c = n_crashes(y)
         n_int, c_int, beta = scalar_points(self.break_even(**x), y, self.increasing)
-        return make_curve(
+        curve = make_curve(
             self.name, len(y) - n_int, c_int, beta[:, None], self.beta_names, len(y), c
         )
+        return self.with_neutral(curve, y, x)
+
+    def with_neutral(self, curve: Curve, y: np.ndarray, x: dict[str, np.ndarray]) -> Curve:
+        """``curve`` with its :attr:`neutral` point measured on labels ``y`` and inputs ``x``."""
+        if self.neutral is None:
+            return curve
+        m = self.apply(self.thresholds(self.neutral), x)[0]  # (N,)
+        point = (1.0 - float(m.mean()), float((m & y).sum()) / curve.n_crashes)
+        return dataclasses.replace(curve, neutral=point)
 
 
 RULES.bind(DecisionRule)
@@ -165,6 +181,7 @@ class UncertaintyRule(DecisionRule):
 
     consumes = ("ttc_mean", "ttc_std")
     beta_names = ("beta_sigma",)
+    risk_column, neutral = 0, (0.0,)
 
     def apply(self, b, x):  # noqa: D102 (see DecisionRule.apply)
         with np.errstate(invalid="ignore"):
@@ -185,6 +202,7 @@ class DeterministicRule(DecisionRule):
 
     consumes = ("ttc_mean",)
     beta_names = ("beta_mu",)
+    risk_column, neutral = 0, (0.0,)
 
     def apply(self, b, x):  # noqa: D102 (see DecisionRule.apply)
         return _limits(b, x["ttc_mean"][None, :] - b < self.threshold)  # (K, N)
@@ -225,6 +243,7 @@ class DeterministicNLLRule(DecisionRule):
 
     consumes = ("ttc_mean", "nll")
     beta_names = ("beta_mu", "beta_nll")
+    risk_column, neutral = 0, (0.0, np.inf)  # the NLL never fires at +inf
 
     def __init__(self, threshold: float = THRESHOLD_S, max_nll_thresholds: int | None = None):
         super().__init__(threshold)
@@ -282,7 +301,7 @@ class DeterministicNLLRule(DecisionRule):
         curve = make_curve(self.name, lv, c - best[lv], betas, self.beta_names, n, c)
         after = np.r_[np.maximum.accumulate(curve.averted[::-1])[::-1][1:], -np.inf]
         keep = curve.averted >= after  # drop points beaten by one with more autonomy (Pareto)
-        return Curve(
+        front = Curve(
             curve.rule,
             curve.autonomy[keep],
             curve.averted[keep],
@@ -291,6 +310,7 @@ class DeterministicNLLRule(DecisionRule):
             n,
             c,
         )
+        return self.with_neutral(front, y, x)
 
 
 def get_rule(rule: str | DecisionRule, **options: object) -> DecisionRule:
@@ -347,4 +367,5 @@ def evaluate_at(
     for s in range(0, len(b), 256):  # chunks bound the (K, N) mask
         m = r.apply(b[s : s + 256], x)  # (k, N)
         n_int[s : s + 256], c_int[s : s + 256] = m.sum(1), (m & y[None, :]).sum(1)
-    return make_curve(r.name, len(y) - n_int, c_int, b, r.beta_names, len(y), c, ties)
+    curve = make_curve(r.name, len(y) - n_int, c_int, b, r.beta_names, len(y), c, ties)
+    return r.with_neutral(curve, y, x)

@@ -235,6 +235,11 @@ def write_figures(run: Run, sets: dict, latent_map: Any = None) -> dict[str, str
             if curves:
                 fig = curves_figure(curves, title=f"{run.cfg.name}: {title}")
                 save(f"curves_{name}", fig)
+                if name == eval_set:  # the footnote's reading, per set (issue 21, item 4)
+                    fig = curves_figure(
+                        curves, title=f"{run.cfg.name}: {title} (footnote)", x_axis="footnote"
+                    )
+                    save(f"curves_footnote_{name}", fig)
     nll = {}
     for eval_set in run.cfg.eval_sets:
         path = run.prediction(0, eval_set, NLL_ROW)

@@ -13,7 +13,7 @@ import json
 import time
 
 from ppl_ood.evaluation.curves import AUTONOMY_LEVELS, Curve
-from ppl_ood.evaluation.tables import table_markdown
+from ppl_ood.evaluation.tables import table_markdown, thresholds_markdown
 from ppl_ood.experiment.config import TRAIN_SET
 from ppl_ood.experiment.evaluate import N_BOOT_MOTIONS, covers, evaluate_run
 from ppl_ood.experiment.layout import Row, display_name
@@ -44,6 +44,18 @@ def _csv(sets: dict, seeds: list[int], names: dict[str, Row]) -> str:
     return buf.getvalue()
 
 
+#: What the marks and the thresholds tables of table.md mean.
+BETA_LEGEND = (
+    "The rule `mu - beta * sigma < 2 s` is risk-averse only at beta >= 0; at beta < 0 more "
+    "spread makes the car drive on. A cell marked † is reached with beta < 0 in every seed, ‡ in "
+    "some (for Deterministic, beta_mu of `mu - beta_mu < 2 s`; for Deterministic + NLL, its "
+    "beta_mu). Under each table, the thresholds of its cells (median over seeds) and each row's "
+    "beta = 0 point: the autonomy and crashes averted where the rule trusts the predicted mean "
+    "alone. The last row of each table is the random rule (interventions at random avert "
+    "1 - autonomy of the crashes).\n"
+)
+
+
 def _markdown(run: Run, sets: dict, wall: dict) -> str:
     c = run.cfg
     names = run.row_map()
@@ -52,6 +64,7 @@ def _markdown(run: Run, sets: dict, wall: dict) -> str:
         f"Seeds: {run.all_seeds()}; {c.motions} motions per environment; S = "
         f"{c.samples} Monte Carlo samples; crashes averted (%) at each autonomy level.\n"
     )
+    lines.append(BETA_LEGEND)
     for eval_set, d in sets.items():
         kind = "held-out motions of the training environments" if eval_set == TRAIN_SET else "test"
         n = d["scores"].get("deterministic", [{}])[0]
@@ -71,6 +84,7 @@ def _markdown(run: Run, sets: dict, wall: dict) -> str:
                 )
                 + ".\n"
             )
+            lines.append(thresholds_markdown(d["table"]))
         for cause, bc in (d.get("by_cause") or {}).items():
             what = (
                 "crashes caused by unfamiliar objects (unseen in training)"

@@ -28,6 +28,16 @@ class CurveAxis(str, Enum):
     INTERVENTION = "intervention"
     """Fraction of motions with intervention, 1 - autonomy (the paper's text; top left)."""
 
+    FOOTNOTE = "footnote"
+    """The paper's footnote reading: 1 - FP / (FP + TP), the share of interventions that were
+    needed (:meth:`ppl_ood.evaluation.curves.Curve.footnote_autonomy`); top right is better."""
+
+
+def _footnote_x(aut: np.ndarray, avt: np.ndarray, n: int, c: int) -> np.ndarray:
+    inter = (1.0 - aut) * n  # TP + FP
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(inter > 0.5, avt * c / np.maximum(inter, 1e-12), 1.0)
+
 
 _VAE_RE = re.compile(r"[\s+_\-]*\(?\bvae\b\)?", re.IGNORECASE)
 
@@ -58,7 +68,12 @@ def curves_figure(
 
     Every family has its own colour, dashed without the VAE and solid with it; the NLL-only
     baseline (``curve.rule == "nll"`` or a name ``"nll"``) is grey; the random rule (averted =
-    1 - autonomy) is a thin dotted diagonal; the autonomy levels of Table I are shaded.
+    1 - autonomy) is a thin dotted diagonal; the autonomy levels of Table I are shaded. A
+    curve's ``beta = 0`` point (``curve.neutral``: where the rule trusts the predicted mean
+    alone; to its right the rule is reached with beta < 0, not risk-averse) is a dot.
+
+    With ``x_axis="footnote"`` the horizontal axis is the paper's footnote reading of autonomy,
+    TP / (TP + FP); the random rule is then the vertical line at the crash rate C / N.
 
     Args:
         curves: Method name -> :class:`ppl_ood.evaluation.curves.Curve` (anything with ``.autonomy``
@@ -66,7 +81,7 @@ def curves_figure(
         with_vae: Method name -> whether it uses the VAE; None to read it from the name
             (a ``vae`` token: ``"BBB + VAE"``, ``"bbb_vae"``).
         title: Axes title.
-        x_axis: :class:`CurveAxis` (``"autonomy"`` or ``"intervention"``).
+        x_axis: :class:`CurveAxis` (``"autonomy"``, ``"intervention"`` or ``"footnote"``).
         band: Autonomy range to shade (fractions), None for none.
 
     Returns:
@@ -82,6 +97,9 @@ def curves_figure(
     fig = new_figure(6.0, 4.6)
     ax = fig.add_subplot()
     flip = axis is CurveAxis.INTERVENTION
+    foot = axis is CurveAxis.FOOTNOTE
+    if foot:
+        band = None  # Table I's levels are of the text's reading
     if band is not None:
         lo, hi = sorted(band)
         if not 0.0 <= lo <= hi <= 1.0:
@@ -93,7 +111,10 @@ def curves_figure(
             zorder=0,
             label=f"Table I: {100 * lo:g}-{100 * hi:g} % autonomy",
         )
-    ax.plot([0, 1], [1, 0] if not flip else [0, 1], ":", color="0.6", lw=0.8, label="random")
+    if not foot:
+        ax.plot([0, 1], [1, 0] if not flip else [0, 1], ":", color="0.6", lw=0.8, label="random")
+    neutral_label = "beta = 0 (right of it: beta < 0)" if not foot else "beta = 0"
+    random_drawn = False
     spare = iter(SPARE_COLOURS * 4)
     colours: dict[str, str] = {}
     for name, cv in curves.items():
@@ -102,6 +123,12 @@ def curves_figure(
             aut = np.asarray(d["autonomy"] if d else cv.autonomy, dtype=np.float64)
             avt = np.asarray(d["averted"] if d else cv.averted, dtype=np.float64)
             rule = str(d.get("rule", "") if d else getattr(cv, "rule", ""))
+            neutral = d.get("neutral") if d else getattr(cv, "neutral", None)
+            nc = (
+                (int(d["n_motions"]), int(d["n_crashes"]))
+                if d
+                else (int(cv.n_motions), int(cv.n_crashes))
+            ) if foot else None
         except (AttributeError, KeyError, TypeError):
             raise ValueError(
                 f"curves[{name!r}]: expected a Curve (with .autonomy, .averted, .rule) "
@@ -121,11 +148,27 @@ def curves_figure(
             if fam not in colours:
                 colours[fam] = FAMILY_COLOURS.get(fam) or next(spare)
             colour, style = colours[fam], "-" if vae else "--"
-        x = 1.0 - aut if flip else aut
+        if foot:
+            x = _footnote_x(aut, avt, *nc)
+            if not random_drawn:
+                ax.axvline(nc[1] / nc[0], ls=":", color="0.6", lw=0.8, label="random (C / N)")
+                random_drawn = True
+        else:
+            x = 1.0 - aut if flip else aut
         ax.plot(x, avt, style, color=colour, lw=1.8 if vae else 1.5, label=name)
+        if neutral is not None:
+            na, nv = (float(v) for v in neutral)
+            nx = _footnote_x(np.array([na]), np.array([nv]), *nc)[0] if foot else (
+                1.0 - na if flip else na
+            )
+            ax.plot([nx], [nv], "o", color=colour, mec="black", mew=0.6, ms=5, zorder=5,
+                    label=neutral_label)  # fmt: skip
+            neutral_label = None
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1.02)
-    if flip:
+    if foot:
+        ax.set_xlabel("paper's footnote: 1 - FP / (FP + TP), the share of interventions needed")
+    elif flip:
         ax.set_xlabel("fraction of motions with intervention (1 - autonomy)")
     else:
         ax.set_xlabel("autonomy (fraction of motions without intervention)")

@@ -10,6 +10,12 @@ own scenario files are measured the same way)::
 
     python -m ppl_ood.sim.report --motions 10000 --seed 0 --timing 1000
 
+``--scale S`` measures the environments with their plans drawn ``S`` times larger, and
+``--fresh-poses`` with a fresh pose for every motion instead of chained motions: how the scale
+of each built-in scenario was chosen from its ``*_dense`` plan (docs/data.md)::
+
+    python -m ppl_ood.sim.report --scenario textures_dense --env train_a --scale 2.25
+
 ``--place-cones SHARE`` instead prints the cone layout that :func:`place_cones` chooses for one
 environment from the random controller's statistics alone (how ``obstacles/test_cones`` was
 made)::
@@ -180,6 +186,10 @@ def main(argv: list[str] | None = None) -> int:
         metavar="DIR",
         help="extra folder of scenario *.toml files (repeatable)",
     )
+    ap.add_argument("--scale", type=float, default=1.0, help="draw the plans S times larger")
+    ap.add_argument(
+        "--fresh-poses", action="store_true", help="a fresh pose for every motion (no chaining)"
+    )
     ap.add_argument(
         "--place-cones",
         type=float,
@@ -190,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.motions < 1:
         ap.error(f"--motions: must be a positive integer, got {args.motions}")
+    if not 0.1 <= args.scale <= 10.0:
+        ap.error(f"--scale: must be in [0.1, 10], got {args.scale}")
     table = list_scenarios(extra_dirs=args.scenarios_dir)
     if args.scenario is not None and args.scenario not in table:
         ap.error(str(unknown_name("--scenario", args.scenario, table)))
@@ -206,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.place_cones is not None:
         if len(chosen) != 1:
             ap.error("--place-cones: give one environment with --scenario and --env")
-        spec = get_env(*chosen[0], extra_dirs=args.scenarios_dir)
+        spec = get_env(*chosen[0], extra_dirs=args.scenarios_dir).scaled(args.scale)
         try:
             out = place_cones(spec, args.place_cones, motions=args.motions, seed=args.seed)
         except ValueError as e:
@@ -214,8 +226,11 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(out), flush=True)
         return 0
     for sc, e in chosen:
-        spec = get_env(sc, e, extra_dirs=args.scenarios_dir)
-        rec = {"scenario": sc, "env": e, **crash_rates(spec, args.motions, args.seed)}
+        spec = get_env(sc, e, extra_dirs=args.scenarios_dir).scaled(args.scale)
+        rates = crash_rates(spec, args.motions, args.seed, chained=not args.fresh_poses)
+        rec = {"scenario": sc, "env": e, **rates}
+        if args.scale != 1.0 or args.fresh_poses:
+            rec |= {"scale": args.scale, "fresh_poses": args.fresh_poses}
         if args.timing:
             rec.update(motion_timing(spec, args.timing, args.seed))
         print(

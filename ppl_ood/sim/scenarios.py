@@ -105,6 +105,21 @@ class EnvSpec:
             "config": self.config,
         }
 
+    def scaled(self, scale: float) -> EnvSpec:
+        """This environment with its plan drawn ``scale`` times larger (the ``scale`` key).
+
+        Wall points, object positions and spawn rectangles are multiplied; sizes, heights and
+        textures are kept (how the scale of a built-in scenario was chosen, docs/data.md).
+        """
+        d = self.to_dict()
+        cfg = d["config"]
+        for w in cfg["walls"]:
+            w["points"] = [[scale * x, scale * y] for x, y in w["points"]]
+        for o in cfg["objects"]:
+            o["pose"] = [scale * o["pose"][0], scale * o["pose"][1], o["pose"][2]]
+        cfg["spawn"] = [[scale * v for v in r] for r in cfg["spawn"]]
+        return EnvSpec.from_dict(d)
+
     @classmethod
     def from_dict(cls, d: dict) -> EnvSpec:
         """Rebuild a spec from :meth:`to_dict` output (for example from HDF5 attributes).

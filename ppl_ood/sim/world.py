@@ -477,7 +477,7 @@ def _cleanup(client: int, tmp: Path) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
 
 
-def crash_rates(spec: EnvSpec, motions: int = 2000, seed: int = 0) -> dict:
+def crash_rates(spec: EnvSpec, motions: int = 2000, seed: int = 0, chained: bool = True) -> dict:
     """Crash rates of the random controller (no rendering).
 
     Actions are i.i.d. uniform in [-1, 1]; motions are chained (the next starts where the last
@@ -487,6 +487,8 @@ def crash_rates(spec: EnvSpec, motions: int = 2000, seed: int = 0) -> dict:
         spec: The environment.
         motions: Number of motions.
         seed: Seed of the generator.
+        chained: False: a fresh free pose for every motion (another spawn rule, for comparison;
+            the datasets chain).
 
     Returns:
         ``{"crash_rate_2s", "crash_rate_4s", "crash_share_2s", "motions", "seconds",
@@ -510,7 +512,7 @@ def crash_rates(spec: EnvSpec, motions: int = 2000, seed: int = 0) -> dict:
             c4 += int(res.collided[-1])
             if res.collided[CRASH_STEP_2S]:
                 by_kind[res.hit_kind] = by_kind.get(res.hit_kind, 0) + 1
-            pose = None if res.crash_step >= 0 else res.end_pose
+            pose = None if res.crash_step >= 0 or not chained else res.end_pose
         sec = time.perf_counter() - t0
     return {
         "crash_rate_2s": c2 / motions,

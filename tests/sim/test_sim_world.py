@@ -262,3 +262,35 @@ def test_crash_rates_share_by_cause():
     assert abs(sum(shares.values()) - 1.0) < 1e-9 and set(shares) <= {
         "wall", "box", "cylinder", "table", "shelf", "cone"
     }  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- the regime's tools
+def test_report_scale_and_fresh_poses_and_scaled_spec(capsys):
+    from ppl_ood.sim.report import main
+
+    dense = get_env("textures_dense", "train_a")
+    # the default textures plan is the dense one drawn 2.25 times larger
+    assert dense.scaled(2.25).config == get_env("textures", "train_a").config
+    assert main(["--motions", "300", "--scenario", "textures_dense", "--env", "train_a",
+                 "--scale", "2.25", "--fresh-poses"]) == 0  # fmt: skip
+    rec = json.loads(capsys.readouterr().out)
+    assert (rec["scale"], rec["fresh_poses"]) == (2.25, True)
+    fresh = crash_rates(dense.scaled(2.25), motions=300, seed=0, chained=False)
+    assert rec["crash_rate_2s"] == round(fresh["crash_rate_2s"], 4)  # the report rounds
+    with pytest.raises(SystemExit):
+        main(["--scale", "0"])
+
+
+def test_place_cones_stops_at_the_share_and_keeps_cones_apart():
+    from ppl_ood.sim.report import CONE_GAP, _with_cones, place_cones
+
+    spec = get_env("obstacles_dense", "test_cones_sparse")
+    out = place_cones(spec, target_share=0.15, motions=400, seed=0)
+    assert out["cone_share_2s"] > 0.15 and out["cones"]
+    again = crash_rates(_with_cones(spec, out["cones"]), 400, 0)
+    assert again["crash_share_2s"]["cone"] == pytest.approx(out["cone_share_2s"])
+    xy = np.array([c[:2] for c in out["cones"]])
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 99
+    assert d.min() >= CONE_GAP - 1e-9  # each cone's cell is >= 1 m from the cones before it
+    with pytest.raises(ValueError, match="target_share"):
+        place_cones(spec, target_share=1.5)
