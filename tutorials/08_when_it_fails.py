@@ -78,10 +78,10 @@ band = {row["method"]: float(np.mean(row["averted"])) for row in table["rows"]}
 # The same failure, in a form closer to the paper's motivation, appears with unfamiliar
 # *obstacles* (the `obstacles` experiment: traffic cones, never seen in training, that the car
 # must avoid): the VAE decodes a near cone into familiar floor or box, and the rows with the VAE
-# avert fewer of the crashes the cones cause (docs/results_dense.md, the `obstacles` sections; the
-# drive among cones in docs/drive.md). A sampled p(z | x*) (chapter 6's SMC) does not remove
-# it either in the converged runs (docs/results_dense.md, the SMC tables): the overconfidence lies in
-# the generative model, not only in the amortized encoder.
+# avert fewer of the crashes the cones cause (docs/results_dense.md, the `obstacles` sections;
+# the drive among cones in docs/drive.md). A sampled p(z | x*) (chapter 6's SMC) does not
+# remove it either in the converged runs (docs/results_dense.md, the SMC tables): the
+# overconfidence lies in the generative model, not only in the amortized encoder.
 
 # %%
 tut.claim("on test_all every row ranks the 2-s crashes below chance (AUROC < 0.5)",
