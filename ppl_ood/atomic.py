@@ -18,14 +18,35 @@ from pathlib import Path
 from typing import Any
 
 
+class LinkedOutput(ValueError):
+    """An output path is a symbolic link: nothing is written through it."""
+
+
+def refuse_link(path: str | Path, arg: str = "output") -> None:
+    """Refuse an output ``path`` that is a symbolic link (naming ``arg`` and the link's target).
+
+    Raises:
+        LinkedOutput: If ``path`` is a link (broken or not).
+    """
+    p = Path(path)
+    if p.is_symlink():
+        raise LinkedOutput(
+            f"{arg}: {p} is a symbolic link (to {os.readlink(p)}); ppl-ood does not write "
+            "through links, so that a link cannot make it overwrite another file: remove the "
+            "link or choose another path (nothing was written)"
+        )
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary sibling of ``path``; move it onto ``path`` if the block succeeds.
 
     The parent folder is created if needed. The temporary name starts with ``.`` and ends with
-    ``.tmp`` so that globs of the real files never see it.
+    ``.tmp`` so that globs of the real files never see it. A target that is a symbolic link is
+    refused (:class:`LinkedOutput`): no output is written through a link, whatever it names.
     """
     target = Path(path)
+    refuse_link(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     os.close(fd)

@@ -126,7 +126,16 @@ class output_lock:  # noqa: N801 - used as a context manager, like open()
     def _acquire(self) -> int:
         """Open and flock the lock file (retrying if it was replaced under us); its fd."""
         for _ in range(100):
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:  # never through a link: a linked lock would truncate the file it names
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+            except OSError as err:
+                if err.errno != errno.ELOOP:
+                    raise
+                raise OutputLocked(
+                    f"{self.arg}: the lock {self.path} is a symbolic link; ppl-ood does not "
+                    "open locks through links (one could truncate the file it names): remove "
+                    "it and run again (nothing was written)"
+                ) from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as err:

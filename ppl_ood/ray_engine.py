@@ -7,16 +7,19 @@ NLL, drives). On Ray nothing assumes a shared filesystem:
 * **inputs travel by reference**: every argument that names an existing file or folder (a
   ``str`` with a path separator, or a :class:`~pathlib.Path`) is read once by the driver, put in
   Ray's object store, and written by the worker into a private temporary folder, at the same
-  path relative to the driver's working directory (paths outside it go under
-  ``_ppl_ood_abs/``; the working directory itself, ``/`` and their parents are never shipped);
+  path relative to the driver's working directory (paths outside it go under a folder
+  ``_ppl_ood_abs_<random>/`` whose name is drawn afresh for every call, so no path a user types
+  can land there; the working directory itself, ``/`` and their parents are never shipped);
 * the worker runs the task with that folder as its working directory, so relative paths mean
   the same thing there as on the driver (absolute ones are rewritten to their copies), and the
   folders of the outputs exist as the task expects;
 * **outputs come back to the driver**: every file the task created or changed, and every input
   file it deleted, is returned with the result; the driver writes them atomically at their real
-  paths (data files first, ``*.json`` records after them, ``meta.json`` last, so a checkpoint is
-  complete before it says so) and only then reports the task done, so resume works as it does
-  locally. Paths of the worker's folder inside returned JSON files (a checkpoint's provenance)
+  paths, mapped back by a table built from the task's own arguments (a file under the random
+  folder that no argument names is refused, never written; every other path stays inside the
+  working directory): data files first, ``*.json`` records after them, ``meta.json`` last (so a
+  checkpoint is complete before it says so), and only then reports the task done, so resume
+  works as it does locally. Paths of the worker's folder inside returned JSON files (a checkpoint's provenance)
   are mapped back to the driver's paths (``meta.json`` sealed again). A task that raises still
   returns what it wrote (an interrupted training's resume state), then the error is raised
   here. The worker's folder is removed.
@@ -41,6 +44,13 @@ from typing import Any
 __all__ = ["ABS_DIR", "LocalCluster", "RayUnavailable", "connect", "ray_gpus", "run_on_ray"]
 
 ABS_DIR = "_ppl_ood_abs"
+"""The prefix of the folder (``ABS_DIR_<random hex>``) of the paths outside the working dir."""
+
+
+def _abs_dir() -> str:
+    import secrets
+
+    return f"{ABS_DIR}_{secrets.token_hex(8)}"
 """Where a worker puts copies of paths outside the driver's working directory."""
 
 MAX_RETRIES = 3
@@ -80,28 +90,51 @@ def _looks_like_path(x: Any) -> bool:
     return isinstance(x, Path) or (isinstance(x, str) and os.sep in x and "\n" not in x)
 
 
-def _target(path: str | Path, cwd: Path) -> tuple[str, bool]:
+def _target(path: str | Path, cwd: Path, abs_dir: str) -> tuple[str, bool]:
     """``(relative target in the worker folder, whether the argument must be rewritten)``."""
     a = Path(os.path.abspath(os.path.join(cwd, path)))
     try:
         rel = str(a.relative_to(cwd))
         return rel, Path(path).is_absolute() or os.path.normpath(str(path)) != rel
     except ValueError:
-        return str(Path(ABS_DIR) / a.relative_to(a.anchor)), True
+        return str(Path(abs_dir) / a.relative_to(a.anchor)), True
 
 
-def _driver_path(rel: str, cwd: Path) -> Path:
+class WriteOutside(RuntimeError):
+    """A task returned a file outside every path its arguments named: it is not written."""
+
+
+def _driver_path(rel: str, cwd: Path, abs_dir: str, roots: dict[str, str]) -> Path:
+    """The driver path of a worker file ``rel``: by the task's table, never by a typed prefix.
+
+    ``roots`` maps the worker paths of the task's arguments outside the working directory (and
+    their folders) to their driver paths. A file under ``abs_dir`` is mapped through the
+    longest root that holds it; one under no root is refused. Any other path lies inside
+    ``cwd`` (``..`` cannot leave it).
+    """
     parts = Path(rel).parts
-    if parts and parts[0] == ABS_DIR:
-        return Path("/", *parts[1:])
-    return cwd / rel
+    if parts and parts[0] == abs_dir:
+        for r in sorted(roots, key=len, reverse=True):
+            if rel == r or rel.startswith(r + os.sep):
+                return Path(roots[r]) / os.path.relpath(rel, r) if rel != r else Path(roots[r])
+        raise WriteOutside(
+            f"a task returned {rel}, outside every path it was given; it was not written"
+        )
+    dest = Path(os.path.normpath(cwd / rel))
+    if dest != cwd and cwd not in dest.parents:
+        raise WriteOutside(f"a task returned {rel}, outside {cwd}; it was not written")
+    return dest
 
 
-def _plan(args: Any, cwd: Path, cache: dict) -> tuple[list, list, dict]:
-    """Files to ship ``[(rel, ref)]``, folders to create, and argument rewrites of one task."""
+def _plan(args: Any, cwd: Path, cache: dict, abs_dir: str) -> tuple[list, list, dict, dict]:
+    """What one task needs: files to ship, folders, rewrites and its write-back table.
+
+    Returns ``(ships [(rel, ref)], mkdirs, rewrites, roots)``; ``roots`` maps the worker paths
+    of the arguments outside ``cwd`` to their driver paths (:func:`_driver_path`).
+    """
     import ray
 
-    ships, mkdirs, rewrites = [], [], {}
+    ships, mkdirs, rewrites, roots = [], [], {}, {}
 
     def ship_file(p: Path, rel: str) -> None:
         st = p.stat()
@@ -121,9 +154,12 @@ def _plan(args: Any, cwd: Path, cache: dict) -> tuple[list, list, dict]:
             real = Path(os.path.abspath(os.path.join(cwd, x)))
             if real == cwd or real in cwd.parents or real == Path(real.anchor):
                 return  # never ship the working directory, the root or a folder above them
-            rel, rewrite = _target(x, cwd)
+            rel, rewrite = _target(x, cwd, abs_dir)
             if rewrite:
                 rewrites[str(x)] = rel
+            if Path(rel).parts[0] == abs_dir:  # the path and its folder (siblings: .lock, ...)
+                roots[rel] = str(real)
+                roots.setdefault(str(Path(rel).parent), str(real.parent))
             p = cwd / x if not Path(x).is_absolute() else Path(x)
             if p.is_file():
                 ship_file(p, rel)
@@ -135,7 +171,7 @@ def _plan(args: Any, cwd: Path, cache: dict) -> tuple[list, list, dict]:
                 mkdirs.append(str(Path(rel).parent))
 
     visit(args)
-    return ships, mkdirs, rewrites
+    return ships, mkdirs, rewrites, roots
 
 
 def _rewrite(x: Any, table: dict[str, str]) -> Any:
@@ -155,12 +191,12 @@ def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _unmap_json(data: bytes, rel: str, root: Path, driver_cwd: str) -> bytes:
+def _unmap_json(data: bytes, rel: str, root: Path, driver_cwd: str, abs_dir: str) -> bytes:
     """A JSON output with the worker folder's paths replaced by the driver's (resealed)."""
     text = data.decode("utf-8")
     if str(root) not in text:
         return data
-    text = text.replace(f"{root}/{ABS_DIR}", "").replace(str(root), driver_cwd)
+    text = text.replace(f"{root}/{abs_dir}", "").replace(str(root), driver_cwd)
     if Path(rel).name == "meta.json":  # a checkpoint: its seal covers the paths
         import json
 
@@ -174,7 +210,13 @@ def _unmap_json(data: bytes, rel: str, root: Path, driver_cwd: str) -> bytes:
 
 
 def _call(
-    fn: Callable, args: tuple, ships: list, mkdirs: list, rewrites: dict, driver_cwd: str
+    fn: Callable,
+    args: tuple,
+    ships: list,
+    mkdirs: list,
+    rewrites: dict,
+    driver_cwd: str,
+    abs_dir: str = ABS_DIR,
 ) -> tuple:
     """Run ``fn(*args)`` in a private folder laid out like the driver's; return its files.
 
@@ -214,9 +256,11 @@ def _call(
             seen.add(rel)
             data = f.read_bytes()
             if shipped.get(rel) != _sha(data):
-                outputs[rel] = _unmap_json(data, rel, root, driver_cwd) if rel.endswith(
-                    ".json"
-                ) else data
+                outputs[rel] = (
+                    _unmap_json(data, rel, root, driver_cwd, abs_dir)
+                    if rel.endswith(".json")
+                    else data
+                )
         deleted = sorted(set(shipped) - seen)
         back = {v: k for k, v in table.items()}
         return _rewrite(result, back), outputs, deleted, error
@@ -225,21 +269,33 @@ def _call(
         shutil.rmtree(root, ignore_errors=True)
 
 
-def _write_back(outputs: dict[str, bytes], deleted: list[str], cwd: Path) -> None:
-    """Write a task's files at their driver paths, atomically, records last."""
+def _write_back(
+    outputs: dict[str, bytes],
+    deleted: list[str],
+    cwd: Path,
+    abs_dir: str = ABS_DIR,
+    roots: dict[str, str] | None = None,
+) -> None:
+    """Write a task's files at their driver paths, atomically, records last.
+
+    Every path is mapped (:func:`_driver_path`) before anything is written, so a task that
+    returned a file outside its paths writes nothing.
+    """
     from ppl_ood.atomic import atomic_path
 
     def order(rel: str) -> tuple:
         name = Path(rel).name
         return (name == "meta.json", name.endswith(".json"), rel)
 
+    roots = roots or {}
+    dests = {rel: _driver_path(rel, cwd, abs_dir, roots) for rel in [*outputs, *deleted]}
     for rel in sorted(outputs, key=order):
-        dest = _driver_path(rel, cwd)
+        dest = dests[rel]
         dest.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(dest) as tmp:
             Path(tmp).write_bytes(outputs[rel])
     for rel in deleted:
-        _driver_path(rel, cwd).unlink(missing_ok=True)
+        dests[rel].unlink(missing_ok=True)
 
 
 # ----------------------------------------------------------------------------- driver
@@ -261,10 +317,11 @@ def run_on_ray(
     remote = ray.remote(num_cpus=1, num_gpus=num_gpus, max_retries=MAX_RETRIES)(_call)
     cwd = Path.cwd()
     cache: dict = {}
-    pending = {}
+    pending, tables = {}, {}
+    abs_dir = _abs_dir()
     for i, task in enumerate(tasks):
-        ships, mkdirs, rewrites = _plan(task, cwd, cache)
-        pending[remote.remote(fn, tuple(task), ships, mkdirs, rewrites, str(cwd))] = i
+        ships, mkdirs, rewrites, tables[i] = _plan(task, cwd, cache, abs_dir)
+        pending[remote.remote(fn, tuple(task), ships, mkdirs, rewrites, str(cwd), abs_dir)] = i
     results: list[Any] = [None] * len(tasks)
     try:
         while pending:
@@ -275,7 +332,7 @@ def run_on_ray(
                 result, outputs, deleted, error = ray.get(ref)
             except ray.exceptions.RayTaskError as err:
                 raise err.as_instanceof_cause() from None
-            _write_back(outputs, deleted, cwd)
+            _write_back(outputs, deleted, cwd, abs_dir, tables[i])
             if error is not None:  # what the task wrote before it failed is kept
                 raise error
             results[i] = result

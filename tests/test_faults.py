@@ -475,3 +475,72 @@ def test_a_lock_path_is_the_resolved_output(tmp_path, monkeypatch):
                 pass
     finally:
         ro.chmod(0o755)
+
+
+# ----------------------------------------------------------------------------- links (issue 24)
+def test_show_never_writes_through_a_link_or_onto_its_input(made, capsys, tmp_path):
+    """`show --out figs/x.png` with figs/x.png a link to the input made the data file a PNG."""
+    data = tmp_path / "test.h5"
+    shutil.copyfile(made["data"], data)
+    before = sha(data)
+    figs = tmp_path / "figs"
+    figs.mkdir()
+    (figs / "x.png").symlink_to(data)
+    code, err = run(["show", data, "--out", figs / "x.png"], capsys)
+    assert code == 2 and "--out" in err and "symbolic link" in err
+    vae_file = made["vae"] / "model.safetensors"
+    (figs / "v.png").symlink_to(vae_file)
+    vae_before = sha(vae_file)
+    assert run(["show", data, "--out", figs / "v.png"], capsys)[0] == 2
+    assert (sha(data), sha(vae_file)) == (before, vae_before)
+    assert (figs / "x.png").is_symlink() and (figs / "v.png").is_symlink()  # left as they were
+
+
+def test_a_linked_lock_is_refused_and_its_target_kept(made, capsys, tmp_path):
+    """`ln -s ../victim.h5 ck/run.lock` then `train ... --out ck/run` truncated victim.h5."""
+    victim = tmp_path / "victim.h5"
+    shutil.copyfile(made["data"], victim)
+    before = sha(victim)
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    (ck / "run.lock").symlink_to(victim)
+    code, err = run(["train", "predictor", "--family", "deterministic", "--data", made["data"],
+                     "--epochs", "1", "--no-progress", "--out", ck / "run"], capsys)  # fmt: skip
+    assert code == 2 and "lock" in err and "symbolic link" in err
+    assert sha(victim) == before and not (ck / "run").exists()
+
+
+def test_atomic_writes_refuse_a_linked_target(tmp_path):
+    from ppl_ood.atomic import LinkedOutput, write_json_atomic
+
+    target = tmp_path / "keep.txt"
+    target.write_text("keep")
+    (tmp_path / "out.json").symlink_to(target)
+    with pytest.raises(LinkedOutput, match="out.json.*symbolic link"):
+        write_json_atomic(tmp_path / "out.json", {"a": 1})
+    assert target.read_text() == "keep"
+
+
+def test_the_ray_write_back_maps_paths_by_the_tasks_table_not_by_a_prefix(tmp_path):
+    """`train vae --backend ray --out _ppl_ood_abs/<absolute checkpoint>` (a new relative
+    folder) replaced the real checkpoint: the write-back mapped the typed prefix to `/`."""
+    from ppl_ood.ray_engine import ABS_DIR, WriteOutside, _abs_dir, _driver_path, _write_back
+
+    cwd, victim = tmp_path / "cwd", tmp_path / "elsewhere" / "ck" / "meta.json"
+    cwd.mkdir()
+    victim.parent.mkdir(parents=True)
+    victim.write_text("the real checkpoint")
+    abs_dir = _abs_dir()
+    assert abs_dir.startswith(ABS_DIR + "_") and abs_dir != _abs_dir()  # drawn afresh per call
+    typed = f"{ABS_DIR}{victim}"  # the relative folder a user typed
+    assert _driver_path(typed, cwd, abs_dir, {}) == cwd / typed  # stays in the working dir
+    _write_back({typed: b"x"}, [], cwd, abs_dir, {})
+    assert victim.read_text() == "the real checkpoint"
+    forged = f"{abs_dir}{victim}"  # even the random folder maps only through the table
+    with pytest.raises(WriteOutside, match="outside every path"):
+        _write_back({forged: b"x", "ok.txt": b"y"}, [], cwd, abs_dir, {})
+    assert victim.read_text() == "the real checkpoint" and not (cwd / "ok.txt").exists()
+    roots = {f"{abs_dir}{victim.parent}": str(victim.parent)}  # an argument named this folder
+    assert _driver_path(forged, cwd, abs_dir, roots) == victim
+    with pytest.raises(WriteOutside, match="outside"):
+        _driver_path("../escape.txt", cwd, abs_dir, {})

@@ -279,9 +279,17 @@ def _show(args: argparse.Namespace) -> int:
         targets = [(path, out)]
     else:
         raise FileNotFoundError(f"PATH: {path} does not exist; pass a FILE.h5 or a folder")
+    from ppl_ood.atomic import refuse_link
     from ppl_ood.data.storage import crash_shares, num_motions
 
-    for src, _ in targets:  # all checked before any figure is written
+    inputs = {src.resolve() for src, _ in targets}
+    for src, dst in targets:  # all checked before any figure is written
+        refuse_link(dst, "--out")
+        if dst.resolve() in inputs:
+            raise ValueError(
+                f"--out: {dst} is an input of this command ({dst.resolve()}); choose another "
+                "--out (nothing was written)"
+            )
         if num_motions(src) == 0:
             raise ValueError(
                 f"PATH: {src} holds no motions, so there is nothing to show; generate some with "

@@ -69,8 +69,9 @@ def plot_grid(
         )
     fig.suptitle(f"{scenario} / {env}{rates}", fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 0.96), pad=0.3)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    from ppl_ood.figures.common import save_figure
+
+    try:
+        return save_figure(fig, out, dpi=120)  # atomic, and never through a link
+    finally:
+        plt.close(fig)
