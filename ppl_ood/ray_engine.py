@@ -19,10 +19,10 @@ NLL, drives). On Ray nothing assumes a shared filesystem:
   folder that no argument names is refused, never written; every other path stays inside the
   working directory): data files first, ``*.json`` records after them, ``meta.json`` last (so a
   checkpoint is complete before it says so), and only then reports the task done, so resume
-  works as it does locally. Paths of the worker's folder inside returned JSON files (a checkpoint's provenance)
-  are mapped back to the driver's paths (``meta.json`` sealed again). A task that raises still
-  returns what it wrote (an interrupted training's resume state), then the error is raised
-  here. The worker's folder is removed.
+  works as it does locally. Paths of the worker's folder inside returned JSON files (a
+  checkpoint's provenance) are mapped back to the driver's paths (``meta.json`` sealed
+  again). A task that raises still returns what it wrote (an interrupted training's resume
+  state), then the error is raised here. The worker's folder is removed.
 
 Ray retries a task whose worker died (``max_retries``); its partial files are lost with the
 worker (the retry starts the task over). A task that raised is not retried. A task runs with

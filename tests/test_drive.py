@@ -78,6 +78,9 @@ def test_a_huge_threshold_makes_the_car_always_ask_for_help(models, tmp_path):
         (["--encoder", "vi"], "--encoder: unknown name 'vi'"),
         (["--samples", "1"], "--samples"),
         (["--beta", "-1"], "--beta"),
+        (["--beta", "inf"], "--beta"),
+        (["--threshold", "nan"], "--threshold"),  # ran with 0 interventions before (issue 24)
+        (["--threshold", "0"], "--threshold"),
     ],
 )
 def test_bad_options_are_named(models, tmp_path, capsys, extra, message):

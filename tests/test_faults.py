@@ -544,3 +544,36 @@ def test_the_ray_write_back_maps_paths_by_the_tasks_table_not_by_a_prefix(tmp_pa
     assert _driver_path(forged, cwd, abs_dir, roots) == victim
     with pytest.raises(WriteOutside, match="outside"):
         _driver_path("../escape.txt", cwd, abs_dir, {})
+
+
+def test_two_predicts_on_one_out_cannot_mix(made, capsys, tmp_path):
+    """Two `predict` runs on one --out both printed "wrote 120 motions": predict took no lock."""
+    out = tmp_path / "p.json"
+    holder = subprocess.Popen(  # another process writing the same --out
+        [sys.executable, "-c", "import sys, time; from ppl_ood.lock import output_lock\n"
+         f"with output_lock({str(out)!r}, '--out', 'ppl-ood predict'):\n"
+         "    print('held', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        code, err = run(_predict(made, out), capsys)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert code == 2 and "is being written by" in err and not out.exists()
+    assert run(_predict(made, out), capsys)[0] == 0  # once the other writer is gone
+
+
+def test_a_scenario_with_nan_spawn_is_refused(tmp_path):
+    """`spawn = [[nan, nan, nan, nan]]` gave identical white images and NaN poses."""
+    from ppl_ood.sim.scenarios import ScenarioError, list_scenarios
+
+    (tmp_path / "nan.toml").write_text(
+        '[scenario]\nname = "nan"\n[env.one]\nwalls = [{ points = [[0, 0], [6, 0], [6, 5], '
+        '[0, 5]], closed = true }]\nspawn = [[nan, nan, nan, nan]]\n[env.one.textures]\n'
+        'wall = { kind = "plain", colors = [[1, 2, 3]] }\nfloor = { kind = "plain", colors = '
+        "[[4, 5, 6]] }\n"
+    )
+    with pytest.raises(ScenarioError, match=r"env\.one\.spawn\[0\]\[0\].*finite"):
+        list_scenarios(extra_dirs=[tmp_path])

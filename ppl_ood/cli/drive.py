@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from ppl_ood.cli.common import add_scenarios_dir, extra_dirs, positive
@@ -66,8 +67,10 @@ def _drive(args: argparse.Namespace) -> int:
         positive(getattr(args, name), f"--{name}")
     if args.samples < 2:
         raise ValueError("--samples: expected an integer >= 2 (the rule needs a std)")
-    if not args.beta >= 0:
-        raise ValueError(f"--beta: expected a number >= 0, got {args.beta}")
+    if not (args.beta >= 0 and math.isfinite(args.beta)):
+        raise ValueError(f"--beta: expected a finite number >= 0, got {args.beta}")
+    if not (math.isfinite(args.threshold) and args.threshold > 0):
+        raise ValueError(f"--threshold: expected finite seconds > 0, got {args.threshold}")
     encoders = args.encoder or ["amortized", "none"]
     for e in encoders:
         get_encoder(e, "--encoder")  # an unknown name lists the registered ones

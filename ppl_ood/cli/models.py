@@ -292,12 +292,17 @@ def _predict(args: argparse.Namespace) -> int:
         "record_dir": str(args.out.with_suffix(f".{encoder.name}")),
         "plugins": getattr(args, "plugin", []),
     }  # fmt: skip
-    if backend == "ray":  # the whole prediction as one task of the cluster
-        out = run_tasks(predict_job, [(job,)], desc="predict", progress=False, backend="ray",
-                        address=address, num_gpus=ray_gpus(args.device, address))[0]  # fmt: skip
-    else:
-        out = predict_job(job)
-    n = out["config"]["motions"]
-    write_text_atomic(args.out, json.dumps(out, indent=1))
+    from ppl_ood.lock import output_lock
+
+    with output_lock(args.out, "--out", "ppl-ood predict"):  # one writer per output
+        check_prediction_out(args.out, args.overwrite)  # again, now that no one else writes
+        if backend == "ray":  # the whole prediction as one task of the cluster
+            gpus = ray_gpus(args.device, address)
+            out = run_tasks(predict_job, [(job,)], desc="predict", progress=False,
+                            backend="ray", address=address, num_gpus=gpus)[0]  # fmt: skip
+        else:
+            out = predict_job(job)
+        n = out["config"]["motions"]
+        write_text_atomic(args.out, json.dumps(out, indent=1, allow_nan=False))
     print(f"ppl-ood predict: wrote {n} motions to {args.out}", file=sys.stderr)
     return 0

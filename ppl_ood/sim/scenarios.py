@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -194,6 +195,8 @@ def _err(where: str, key: str, msg: str) -> ScenarioError:
 def _num(v: Any, where: str, key: str, lo: float | None = None, hi: float | None = None) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise _err(where, key, f"expected a number, got {v!r}")
+    if not math.isfinite(v):
+        raise _err(where, key, f"expected a finite number, got {v!r}")
     if (lo is not None and v < lo) or (hi is not None and v > hi):
         raise _err(where, key, f"value {v!r} is outside [{lo}, {hi}]")
     return float(v)
