@@ -184,3 +184,15 @@ def test_full_spawn_region_is_a_one_line_error(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert re.search(r"garage\.toml: key 'env\.train\.spawn': no collision-free pose", err)
+
+
+def test_show_draws_a_checkpoints_learning_curves(tmp_path, capsys, make_motions):
+    data = make_motions(24)
+    ck = tmp_path / "det"
+    assert main(["train", "predictor", "--family", "deterministic", "--data", str(data),
+                 "--epochs", "2", "--no-progress", "--out", str(ck)]) == 0  # fmt: skip
+    png = tmp_path / "lc.png"
+    assert main(["show", str(ck), "--out", str(png)]) == 0
+    assert png.stat().st_size > 1000 and "kept epoch" in capsys.readouterr().out
+    assert main(["show", str(ck), "--out", str(ck / "lc.png")]) == 2  # never inside the input
+    assert "inside the checkpoint" in capsys.readouterr().err

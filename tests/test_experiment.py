@@ -143,8 +143,11 @@ def test_run_folder_has_config_metrics_tables_and_every_figure(tiny_run):
         "ttc_histograms",
         "curve_fan_familiar",
         "curve_fan_unfamiliar",
+        "curves_footnote_test_cones",  # the paper footnote's reading, per set
+        "learning_curves",  # every checkpoint's training, its kept epoch marked
     ):
         assert (out / "figures" / f"{name}.png").stat().st_size > 1000, name
+    assert "curves_footnote_test_cones_unfamiliar" not in report["figures"]  # per set only
     table = (out / "table.md").read_text()
     for method in (
         "Deterministic",

@@ -93,6 +93,22 @@ def test_curves_figure_marks_beta_zero_and_draws_the_footnote_reading(curves, tm
     assert "FP / (FP + TP)" in foot.axes[0].get_xlabel()
 
 
+def test_learning_curves_figure_marks_the_kept_epoch(tmp_path):
+    recs = {
+        "vae": {"losses": [5.0, 4.0, 3.5], "val_losses": [5.2, 4.1, 4.3], "best_epoch": 1,
+                "stopped_early": True},
+        "bbb": {"losses": [9e4, 8e4], "val_losses": [10.2, 10.1], "best_epoch": 1},
+    }  # fmt: skip
+    fig = plots.learning_curves_figure(recs, title="t")
+    check_png(fig, tmp_path / "lc.png")
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    assert titles == ["vae: kept 2 of 3 (stopped early)", "bbb: kept 2 of 2 (ran to its cap)"]
+    kept = [ln for ax in fig.axes for ln in ax.get_lines() if ln.get_label() == "kept epoch"]
+    assert [tuple(ln.get_ydata()) for ln in kept] == [(4.1,), (10.1,)]
+    with pytest.raises(ValueError, match="records"):
+        plots.learning_curves_figure({})
+
+
 def test_family_key():
     assert plots.family_key("BBB + VAE") == plots.family_key("bbb_vae") == "bbb"
     assert plots.family_key("Concrete Dropout + VAE") == "concrete_dropout"

@@ -86,10 +86,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "show",
-        help="PNG grid of sample images of a motions file (or of every */*.h5 in a folder)",
+        help="PNG grid of sample images of a motions file (or of every */*.h5 in a folder); "
+        "of a checkpoint folder, its learning curves",
     )
     p.add_argument(
-        "path", type=Path, help="a FILE.h5, or a folder: DIR (holding S/E.h5) or DIR/S (E.h5)"
+        "path",
+        type=Path,
+        help="a FILE.h5, a folder: DIR (holding S/E.h5) or DIR/S (E.h5), or a checkpoint folder",
     )
     p.add_argument(
         "--out", type=Path, required=True, help="a .png (PATH a file) or a folder (PATH a folder)"
@@ -247,6 +250,29 @@ def _generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _show_checkpoint(path: Path, out: Path) -> int:
+    from ppl_ood.atomic import refuse_link
+    from ppl_ood.checkpoint import read_metadata
+    from ppl_ood.figures import learning_curves_figure, save_figure
+
+    if out.suffix.lower() != ".png":
+        raise ValueError(f"--out: PATH is a checkpoint, so --out must end in .png (got {out})")
+    refuse_link(out, "--out")
+    if out.resolve().is_relative_to(path.resolve()):
+        raise ValueError(f"--out: {out} lies inside the checkpoint {path}; choose another --out")
+    rec = read_metadata(path).get("record") or {}
+    if not rec.get("val_losses"):
+        raise ValueError(
+            f"PATH: the checkpoint {path} holds no training record (made before records were "
+            "kept, or not trained by ppl-ood); there is no learning curve to show"
+        )
+    save_figure(learning_curves_figure({path.name: rec}, title=f"{path}: learning curves"), out)
+    best = int(rec.get("best_epoch", -1)) + 1
+    how = "stopped early" if rec.get("stopped_early") else "ran to its epoch cap"
+    print(f"{out}  (kept epoch {best} of {rec.get('epochs_run')}; {how})")
+    return 0
+
+
 def _show(args: argparse.Namespace) -> int:
     from ppl_ood.data.figures import plot_grid
     from ppl_ood.data.generate import check_positive
@@ -259,6 +285,8 @@ def _show(args: argparse.Namespace) -> int:
                 f"{MAX_GRID * 64} x {MAX_GRID * 36} pixels), got {value}"
             )
     path, out = args.path, args.out
+    if path.is_dir() and (path / "meta.json").is_file():  # a checkpoint: its learning curves
+        return _show_checkpoint(path, out)
     if path.is_dir():
         # DIR (holding S/E.h5) or DIR/S (holding E.h5); never the shards in E.shards/
         files = sorted(path.glob("*.h5")) or sorted(path.glob("*/*.h5"))

@@ -206,6 +206,23 @@ def latent_map_file(run: Run) -> str | None:
     return str(save_figure(fig, run.root / "figures" / "latent_map.png"))
 
 
+def _training_curves(run: Run) -> dict[str, dict]:
+    """``seed_<s>/<model>`` -> the training record of every checkpoint of the run."""
+    from ppl_ood.checkpoint import CheckpointError, read_metadata
+
+    out = {}
+    for s in run.all_seeds():
+        recon = [Row(f, "amortized", recon=True).model for f in run.cfg.recon_families]
+        for m in ["vae", *run.cfg.families, *recon]:
+            try:
+                rec = read_metadata(run.checkpoint(s, m)).get("record") or {}
+            except (CheckpointError, OSError, ValueError):
+                continue
+            if rec.get("val_losses"):
+                out[f"seed_{s}/{m}"] = rec
+    return out
+
+
 def write_figures(run: Run, sets: dict, latent_map: Any = None) -> dict[str, str]:
     """Write every figure the run's files allow; return figure name -> path.
 
@@ -213,7 +230,12 @@ def write_figures(run: Run, sets: dict, latent_map: Any = None) -> dict[str, str
     already under way (else the latent map is computed here).
     """
     from ppl_ood.experiment.tasks import read_result
-    from ppl_ood.figures import curves_figure, nll_histogram_figure, save_figure
+    from ppl_ood.figures import (
+        curves_figure,
+        learning_curves_figure,
+        nll_histogram_figure,
+        save_figure,
+    )
     from ppl_ood.models.io import load_vae
 
     out_dir = run.root / "figures"
@@ -240,6 +262,12 @@ def write_figures(run: Run, sets: dict, latent_map: Any = None) -> dict[str, str
                         curves, title=f"{run.cfg.name}: {title} (footnote)", x_axis="footnote"
                     )
                     save(f"curves_footnote_{name}", fig)
+    records = _training_curves(run)
+    if records:
+        save(
+            "learning_curves",
+            learning_curves_figure(records, title=f"{run.cfg.name}: training per checkpoint"),
+        )
     nll = {}
     for eval_set in run.cfg.eval_sets:
         path = run.prediction(0, eval_set, NLL_ROW)

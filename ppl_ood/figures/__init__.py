@@ -29,8 +29,10 @@ from ppl_ood.figures.drives import Drive, drive_uncertainty_figure, drive_uncert
 from ppl_ood.figures.images import NLLUnit, nll_histogram_figure, reconstructions_figure
 from ppl_ood.figures.latent import latent_map_figure
 from ppl_ood.figures.teaching import curve_fan_figure, rule_scatter_figure, ttc_histogram_figure
+from ppl_ood.figures.training import learning_curves_figure
 
 __all__ = [
+    "learning_curves_figure",
     "DPI",
     "FAMILY_COLOURS",
     "NLL_COLOUR",
