@@ -59,6 +59,43 @@ def cpu_flags() -> frozenset[str]:
     return frozenset()
 
 
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or the platform's processor string."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name") and ":" in line:
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_record() -> dict:
+    """What a result's numerics depend on besides the code: the CPU, its bf16 units, torch.
+
+    Floating-point results are byte-identical run to run on one kind of CPU, not across kinds
+    (an AMX Intel and an AVX2 AMD order their sums differently), so every run folder and
+    results page names the machine it ran on.
+    """
+    import os
+
+    import torch
+
+    flags = cpu_flags()
+    return {
+        "cpu": cpu_name(),
+        "cpus": os.cpu_count(),
+        "amx_bf16": "amx_bf16" in flags,
+        "avx512_bf16": "avx512_bf16" in flags,
+        "avx2": "avx2" in flags,
+        "torch": torch.__version__,
+        "mkldnn": bool(torch.backends.mkldnn.is_available()),
+        "threads": torch.get_num_threads(),
+    }
+
+
 def native_bf16(device_type: str = "cpu") -> bool:
     """Whether ``device_type`` does bf16 arithmetic natively (not emulated).
 

@@ -47,7 +47,7 @@ ABS_DIR = "_ppl_ood_abs"
 """The prefix of the folder (``ABS_DIR_<random hex>``) of the paths outside the working dir."""
 
 
-def _abs_dir() -> str:
+def new_abs_dir() -> str:
     import secrets
 
     return f"{ABS_DIR}_{secrets.token_hex(8)}"
@@ -104,7 +104,7 @@ class WriteOutside(RuntimeError):
     """A task returned a file outside every path its arguments named: it is not written."""
 
 
-def _driver_path(rel: str, cwd: Path, abs_dir: str, roots: dict[str, str]) -> Path:
+def driver_path(rel: str, cwd: Path, abs_dir: str, roots: dict[str, str]) -> Path:
     """The driver path of a worker file ``rel``: by the task's table, never by a typed prefix.
 
     ``roots`` maps the worker paths of the task's arguments outside the working directory (and
@@ -130,7 +130,7 @@ def _plan(args: Any, cwd: Path, cache: dict, abs_dir: str) -> tuple[list, list, 
     """What one task needs: files to ship, folders, rewrites and its write-back table.
 
     Returns ``(ships [(rel, ref)], mkdirs, rewrites, roots)``; ``roots`` maps the worker paths
-    of the arguments outside ``cwd`` to their driver paths (:func:`_driver_path`).
+    of the arguments outside ``cwd`` to their driver paths (:func:`driver_path`).
     """
     import ray
 
@@ -269,7 +269,7 @@ def _call(
         shutil.rmtree(root, ignore_errors=True)
 
 
-def _write_back(
+def write_back(
     outputs: dict[str, bytes],
     deleted: list[str],
     cwd: Path,
@@ -278,7 +278,7 @@ def _write_back(
 ) -> None:
     """Write a task's files at their driver paths, atomically, records last.
 
-    Every path is mapped (:func:`_driver_path`) before anything is written, so a task that
+    Every path is mapped (:func:`driver_path`) before anything is written, so a task that
     returned a file outside its paths writes nothing.
     """
     from ppl_ood.atomic import atomic_path
@@ -288,7 +288,7 @@ def _write_back(
         return (name == "meta.json", name.endswith(".json"), rel)
 
     roots = roots or {}
-    dests = {rel: _driver_path(rel, cwd, abs_dir, roots) for rel in [*outputs, *deleted]}
+    dests = {rel: driver_path(rel, cwd, abs_dir, roots) for rel in [*outputs, *deleted]}
     for rel in sorted(outputs, key=order):
         dest = dests[rel]
         dest.parent.mkdir(parents=True, exist_ok=True)
@@ -318,7 +318,7 @@ def run_on_ray(
     cwd = Path.cwd()
     cache: dict = {}
     pending, tables = {}, {}
-    abs_dir = _abs_dir()
+    abs_dir = new_abs_dir()
     for i, task in enumerate(tasks):
         ships, mkdirs, rewrites, tables[i] = _plan(task, cwd, cache, abs_dir)
         pending[remote.remote(fn, tuple(task), ships, mkdirs, rewrites, str(cwd), abs_dir)] = i
@@ -332,7 +332,7 @@ def run_on_ray(
                 result, outputs, deleted, error = ray.get(ref)
             except ray.exceptions.RayTaskError as err:
                 raise err.as_instanceof_cause() from None
-            _write_back(outputs, deleted, cwd, abs_dir, tables[i])
+            write_back(outputs, deleted, cwd, abs_dir, tables[i])
             if error is not None:  # what the task wrote before it failed is kept
                 raise error
             results[i] = result

@@ -41,6 +41,7 @@ from _bench_common import on_one_thread  # sibling module: scripts/ is on sys.pa
 
 from ppl_ood.evaluation.rules import get_rule
 from ppl_ood.evaluation.ttc import time_to_collision
+from ppl_ood.inference.precision import cpu_name
 from ppl_ood.inference.predictive import posterior_predictive
 
 BETAS = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0)
@@ -174,20 +175,6 @@ def _decision_changes(vae, fam, images, actions, num_samples) -> dict:
         "change_rate_fp32_seed0_vs_seed1": float((m32 != m32b).mean()),
         "intervention_rate_fp32": float(m32.mean()),
     }
-
-
-def cpu_name() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), or the platform's processor string."""
-    import platform
-    from pathlib import Path
-
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _floors(vae, fams, images, actions, peak: float, peak_bf16: float, repeats: int) -> dict:

@@ -314,10 +314,18 @@ def build_page(runs: list[Path], out: Path, notes: Path | None = None) -> str:
         dest = fig_root / run.name
         dest.mkdir(parents=True, exist_ok=True)
         parts.append(f"## {exp['name']}, preset `{exp['preset']}` (`{run.name}`)\n")
+        conf_path = run / "config.json"
+        machine = json.loads(conf_path.read_text()).get("machine") if conf_path.is_file() else None
+        where = (
+            f" on {machine['cpu']} ({machine['cpus']} CPUs; AMX-BF16 "
+            f"{'yes' if machine['amx_bf16'] else 'no'}; torch {machine['torch']})"
+            if machine
+            else " (machine not recorded in this run folder)"
+        )
         parts.append(
             f"`ppl-ood reproduce {exp['name']} --preset {exp['preset']} --seeds "
-            f"{len(metrics['seeds'])} --out {run}`; wall time {wall['total'] / 60:.1f} min "
-            "(" + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items() if k != "total") + ").\n"
+            f"{len(metrics['seeds'])} --out {run}`{where}; wall time {wall['total'] / 60:.1f} "
+            "min (" + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items() if k != "total") + ").\n"
         )
         table = (run / "table.md").read_text().split("\n", 1)[1]  # drop its title line
         parts.append(table.replace("\n## ", "\n### "))

@@ -524,26 +524,26 @@ def test_atomic_writes_refuse_a_linked_target(tmp_path):
 def test_the_ray_write_back_maps_paths_by_the_tasks_table_not_by_a_prefix(tmp_path):
     """`train vae --backend ray --out _ppl_ood_abs/<absolute checkpoint>` (a new relative
     folder) replaced the real checkpoint: the write-back mapped the typed prefix to `/`."""
-    from ppl_ood.ray_engine import ABS_DIR, WriteOutside, _abs_dir, _driver_path, _write_back
+    from ppl_ood.ray_engine import ABS_DIR, WriteOutside, driver_path, new_abs_dir, write_back
 
     cwd, victim = tmp_path / "cwd", tmp_path / "elsewhere" / "ck" / "meta.json"
     cwd.mkdir()
     victim.parent.mkdir(parents=True)
     victim.write_text("the real checkpoint")
-    abs_dir = _abs_dir()
-    assert abs_dir.startswith(ABS_DIR + "_") and abs_dir != _abs_dir()  # drawn afresh per call
+    abs_dir = new_abs_dir()
+    assert abs_dir.startswith(ABS_DIR + "_") and abs_dir != new_abs_dir()  # drawn afresh per call
     typed = f"{ABS_DIR}{victim}"  # the relative folder a user typed
-    assert _driver_path(typed, cwd, abs_dir, {}) == cwd / typed  # stays in the working dir
-    _write_back({typed: b"x"}, [], cwd, abs_dir, {})
+    assert driver_path(typed, cwd, abs_dir, {}) == cwd / typed  # stays in the working dir
+    write_back({typed: b"x"}, [], cwd, abs_dir, {})
     assert victim.read_text() == "the real checkpoint"
     forged = f"{abs_dir}{victim}"  # even the random folder maps only through the table
     with pytest.raises(WriteOutside, match="outside every path"):
-        _write_back({forged: b"x", "ok.txt": b"y"}, [], cwd, abs_dir, {})
+        write_back({forged: b"x", "ok.txt": b"y"}, [], cwd, abs_dir, {})
     assert victim.read_text() == "the real checkpoint" and not (cwd / "ok.txt").exists()
     roots = {f"{abs_dir}{victim.parent}": str(victim.parent)}  # an argument named this folder
-    assert _driver_path(forged, cwd, abs_dir, roots) == victim
+    assert driver_path(forged, cwd, abs_dir, roots) == victim
     with pytest.raises(WriteOutside, match="outside"):
-        _driver_path("../escape.txt", cwd, abs_dir, {})
+        driver_path("../escape.txt", cwd, abs_dir, {})
 
 
 def test_two_predicts_on_one_out_cannot_mix(made, capsys, tmp_path):

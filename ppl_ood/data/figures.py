@@ -69,9 +69,11 @@ def plot_grid(
         )
     fig.suptitle(f"{scenario} / {env}{rates}", fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 0.96), pad=0.3)
-    from ppl_ood.figures.common import save_figure
+    from ppl_ood.atomic import atomic_path
 
-    try:
-        return save_figure(fig, out, dpi=120)  # atomic, and never through a link
+    try:  # atomic, and never through a link
+        with atomic_path(out) as tmp, open(tmp, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=120)
     finally:
         plt.close(fig)
+    return Path(out)

@@ -53,7 +53,8 @@ AUTONOMY_LEVELS = (0.5, 0.6, 0.7, 0.8, 0.9)
 
 
 # ----------------------------------------------------------------------------- the curve
-def _encode(x: float) -> float | str:
+def json_float(x: float) -> float | str:
+    """``x`` for strict JSON: a float, or ``"inf"`` / ``"-inf"`` (``from_dict`` reads both)."""
     return float(x) if np.isfinite(x) else str(float(x))  # "inf", "-inf": strict JSON
 
 
@@ -145,7 +146,7 @@ class Curve:
             "rule": self.rule,
             "autonomy": self.autonomy.tolist(),
             "averted": self.averted.tolist(),
-            "betas": [[_encode(v) for v in row] for row in self.betas],
+            "betas": [[json_float(v) for v in row] for row in self.betas],
             "beta_names": list(self.beta_names),
             "n_motions": self.n_motions,
             "n_crashes": self.n_crashes,

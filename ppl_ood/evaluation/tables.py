@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from ppl_ood.evaluation.curves import AUTONOMY_LEVELS, Curve, _encode
+from ppl_ood.evaluation.curves import AUTONOMY_LEVELS, Curve, json_float
 from ppl_ood.evaluation.metrics import bootstrap_ci
 
 #: The marks of a cell reached with beta < 0: in every seed, in some seeds.
@@ -40,7 +40,7 @@ def _thresholds(cs: Sequence[Curve], levels: Sequence[float]) -> dict:
     neutral = [cv.neutral for cv in cs if cv.neutral is not None]
     return {
         "beta_names": list(cs[0].beta_names),
-        "thresholds": [[_encode(v) for v in lv] for lv in np.median(b, axis=0)],
+        "thresholds": [[json_float(v) for v in lv] for lv in np.median(b, axis=0)],
         "below_zero": None if col is None else (b[:, :, col] < 0).sum(0).tolist(),
         "neutral": None
         if len(neutral) < len(cs)

@@ -42,6 +42,7 @@ class Run(RunLayout):
     def write_config(self) -> None:
         """Write ``config.json``; refuse a folder that holds a run of other settings."""
         from ppl_ood.checkpoint import package_versions
+        from ppl_ood.inference.precision import machine_record
 
         path = self.root / "config.json"
         mine = {
@@ -67,6 +68,7 @@ class Run(RunLayout):
                 "experiment": mine,
                 "seeds": done,
                 "versions": package_versions(),
+                "machine": machine_record(),  # informational: not part of the settings' match
                 "source": self.cfg.source,
             },
         )

@@ -42,7 +42,8 @@ CONE_CELL = 0.5
 CONE_GAP = 1.0
 
 
-def _with_cones(spec: EnvSpec, cones: list[list[float]]) -> EnvSpec:
+def with_cones(spec: EnvSpec, cones: list[list[float]]) -> EnvSpec:
+    """``spec`` with its traffic cones replaced by cones at ``cones`` (``[x, y, yaw_deg]``)."""
     d = spec.to_dict()
     d["config"]["objects"] = [o for o in d["config"]["objects"] if o["kind"] != "cone"] + [
         {"kind": "cone", "pose": c} for c in cones
@@ -85,7 +86,7 @@ def place_cones(
     rng = np.random.default_rng(seed)
     cones: list[list[float]] = []
     while len(cones) < max_cones:
-        cur = _with_cones(spec, cones)
+        cur = with_cones(spec, cones)
         with World(cur) as w:
             lo, hi = (
                 np.asarray(cur.config["spawn"]).min(0)[:2],
@@ -112,7 +113,7 @@ def place_cones(
             break
         yaw = float(rng.integers(-90, 91))
         cones.append([round(float(centres[k, 0]), 3), round(float(centres[k, 1]), 3), yaw])
-        rates = crash_rates(_with_cones(spec, cones), motions, seed)
+        rates = crash_rates(with_cones(spec, cones), motions, seed)
         share = rates["crash_share_2s"].get("cone", 0.0)
         if share > target_share:
             return {"cones": cones, "crash_rate_2s": rates["crash_rate_2s"], "cone_share_2s": share}

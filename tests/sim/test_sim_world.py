@@ -282,12 +282,12 @@ def test_report_scale_and_fresh_poses_and_scaled_spec(capsys):
 
 
 def test_place_cones_stops_at_the_share_and_keeps_cones_apart():
-    from ppl_ood.sim.report import CONE_GAP, _with_cones, place_cones
+    from ppl_ood.sim.report import CONE_GAP, place_cones, with_cones
 
     spec = get_env("obstacles_dense", "test_cones_sparse")
     out = place_cones(spec, target_share=0.15, motions=400, seed=0)
     assert out["cone_share_2s"] > 0.15 and out["cones"]
-    again = crash_rates(_with_cones(spec, out["cones"]), 400, 0)
+    again = crash_rates(with_cones(spec, out["cones"]), 400, 0)
     assert again["crash_share_2s"]["cone"] == pytest.approx(out["cone_share_2s"])
     xy = np.array([c[:2] for c in out["cones"]])
     d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 99
