@@ -56,17 +56,17 @@ def test_tiny_comparison_writes_its_report_and_resumes(tmp_path):
     cli = [sys.executable, "-m", "ppl_ood.cli"]
     data = tmp_path / "data"
     for env in ("train", "test_cones"):
-        gen = ["generate", "--scenario", "obstacles", "--env", env, "--motions", "40", "--out",
+        gen = ["generate", "--scenario", "obstacles_dense", "--env", env, "--motions", "40", "--out",
                str(data), "--no-progress"]  # fmt: skip
         subprocess.run([*cli, *gen], check=True, capture_output=True)
-    train = [str(data / "obstacles" / "train.h5")]
+    train = [str(data / "obstacles_dense" / "train.h5")]
     judge = tmp_path / "judge"
     subprocess.run([*cli, "train", "predictor", "--family", "deterministic", "--data", *train,
                     "--epochs", "1", "--out", str(judge), "--no-progress"], check=True,
                    capture_output=True)  # fmt: skip
     settings = {"dl": {"likelihood": "discretized_logistic"}, "cb": {"likelihood":
                 "continuous_bernoulli"}}  # fmt: skip
-    kw = dict(test_files=[str(data / "obstacles" / "test_cones.h5")], focus_kind="cone",
+    kw = dict(test_files=[str(data / "obstacles_dense" / "test_cones.h5")], focus_kind="cone",
               settings=settings, epochs=1, workers=1, progress=False, nll_samples=2, samples=2,
               extra_options={"channels": [4, 4, 4], "latent_dim": 4})  # fmt: skip
     out = tmp_path / "cmp"

@@ -303,6 +303,6 @@ def _predict(args: argparse.Namespace) -> int:
         else:
             out = predict_job(job)
         n = out["config"]["motions"]
-        write_text_atomic(args.out, json.dumps(out, indent=1, allow_nan=False))
+        write_text_atomic(args.out, json.dumps(out, indent=1))
     print(f"ppl-ood predict: wrote {n} motions to {args.out}", file=sys.stderr)
     return 0
