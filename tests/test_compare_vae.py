@@ -56,8 +56,8 @@ def test_tiny_comparison_writes_its_report_and_resumes(tmp_path):
     cli = [sys.executable, "-m", "ppl_ood.cli"]
     data = tmp_path / "data"
     for env in ("train", "test_cones"):
-        gen = ["generate", "--scenario", "obstacles_dense", "--env", env, "--motions", "40", "--out",
-               str(data), "--no-progress"]  # fmt: skip
+        gen = ["generate", "--scenario", "obstacles_dense", "--env", env, "--motions", "40",
+               "--out", str(data), "--no-progress"]  # fmt: skip
         subprocess.run([*cli, *gen], check=True, capture_output=True)
     train = [str(data / "obstacles_dense" / "train.h5")]
     judge = tmp_path / "judge"
