@@ -223,6 +223,33 @@ def _verdict(v: bool | None) -> str:
     return "not testable" if v is None else ("yes" if v else "no")
 
 
+def _family_pairs_where_averse(table: dict) -> tuple[list[int], list[tuple[str, str, bool]]]:
+    """"family + VAE >= family" judged per family, each at its own levels with beta >= 0.
+
+    A family is testable where both its rows are reached with beta >= 0 in every seed; the
+    claim holds if every testable family gains (mean over its levels), and is not testable when
+    no family is. Returns (the union of the levels used, [(claim, text, holds)] or []).
+    """
+    rows = {r["method"]: r for r in table["rows"]}
+    used: set[int] = set()
+    diffs, untestable = {}, []
+    for f in [m for m in rows if m + " + VAE" in rows]:
+        keep = _risk_averse_levels(table, [f, f + " + VAE"])
+        if not keep:
+            untestable.append(f)
+            continue
+        used |= set(keep)
+        m = _means(table, keep)
+        diffs[f] = (m[f + " + VAE"] - m[f], keep)
+    if not diffs:
+        return [], []
+    text = ", ".join(
+        f"{f} {d:+.1f} ({_levels_text(table, k)})" for f, (d, k) in diffs.items()
+    ) + (f"; no level with beta >= 0: {', '.join(untestable)}" if untestable else "")
+    holds = all(d >= 0 for d, _ in diffs.values())
+    return sorted(used), [("family + VAE >= family", text, holds)]
+
+
 def claim_records(metrics: dict) -> list[dict]:
     """Every claim of :func:`_claims` as a record: claim, set, both readings and verdicts."""
     out = []
@@ -237,6 +264,8 @@ def claim_records(metrics: dict) -> list[dict]:
             for claim, text, holds in whole:
                 keep = _risk_averse_levels(table, _claim_methods(claim, table))
                 averse = [c for c in _claim_checks(_means(table, keep), eval_set) if c[0] == claim]
+                if claim.startswith("family + VAE"):  # each family on its own levels
+                    keep, averse = _family_pairs_where_averse(table)
                 out.append(
                     {
                         "claim": claim,
@@ -274,6 +303,33 @@ def lead_table(named: list[tuple[str, dict]]) -> list[str]:
                 f"| {claim} | {label} | {r['where']} | {averse} | {_verdict(r['whole'])} |"
             )
     return lines if len(lines) > 2 else []
+
+
+def compact_table(named: list[tuple[str, dict]]) -> list[str]:
+    """The README's table: a row per claim and set, a column per run.
+
+    Each cell holds the verdict where beta >= 0 (with its levels), then on the whole curve
+    (``python scripts/results_page.py RUNS --out PAGE --readme-table`` prints it).
+    """
+    labels = [label for label, _ in named]
+    cells: dict[tuple[str, str], dict[str, str]] = {}
+    for label, m in named:
+        for r in claim_records(m):
+            averse = _verdict(r["averse"])
+            if r["averse"] is not None:
+                averse += f" at {r['levels']}"
+            cells.setdefault((r["claim"], r["where"]), {})[label] = (
+                f"{averse}; whole curve {_verdict(r['whole'])}"
+            )
+    lines = [
+        "| claim | set | " + " | ".join(labels) + " |",
+        "|:--|:--|" + "|".join(":--" for _ in labels) + "|",
+    ]
+    for (claim, where), by in cells.items():
+        lines.append(
+            f"| {claim} | {where} | " + " | ".join(by.get(lb, "not run") for lb in labels) + " |"
+        )
+    return lines
 
 
 def build_page(runs: list[Path], out: Path, notes: Path | None = None) -> str:
@@ -386,6 +442,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="the page (e.g. docs/results.md)")
     parser.add_argument("--notes", type=Path, default=None, help="Markdown to include (optional)")
     parser.add_argument("--tiny", action="store_true", help="make a tiny run first (smoke test)")
+    parser.add_argument(
+        "--readme-table",
+        action="store_true",
+        help="also print the README's table of claims (where beta >= 0, and on the whole curve)",
+    )
     ns = parser.parse_args(argv)
     runs = list(ns.runs)
     out = ns.out
@@ -396,6 +457,9 @@ def main(argv: list[str] | None = None) -> int:
     if not runs or missing:
         parser.error(f"pass finished run folders (with metrics.json); missing: {missing}")
     build_page(runs, out, ns.notes)
+    if ns.readme_table:
+        named = [(r.name, json.loads((r / "metrics.json").read_text())) for r in runs]
+        print("\n".join(compact_table(named)))
     if ns.out != out:  # --tiny with a non-.md --out (the test harness): also leave that file
         ns.out.write_text(json.dumps({"page": str(out)}))
     print(f"results_page: wrote {out}", file=sys.stderr)
