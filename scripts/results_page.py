@@ -223,12 +223,39 @@ def _verdict(v: bool | None) -> str:
     return "not testable" if v is None else ("yes" if v else "no")
 
 
-def _family_pairs_where_averse(table: dict) -> tuple[list[int], list[tuple[str, str, bool]]]:
+def _nll_below_where_averse(table: dict) -> tuple[list[int], list, str | None]:
+    """"NLL below every + VAE row", each + VAE row at its own levels with beta >= 0.
+
+    The NLL rule has no risk reading, so only the + VAE row restricts the levels. Returns (the
+    union of the levels used, [(claim, text, holds)] or [], "k of n rows testable").
+    """
+    rows = {r["method"]: r for r in table["rows"]}
+    vae = [m for m in rows if m.endswith(" + VAE")]
+    if "NLL" not in rows or not vae:
+        return [], [], None
+    used: set[int] = set()
+    gaps = {}
+    for v in vae:
+        keep = _risk_averse_levels(table, [v])
+        if keep:
+            used |= set(keep)
+            m = _means(table, keep)
+            gaps[v] = (m["NLL"] - m[v], keep)
+    testable = f"{len(gaps)} of {len(vae)} + VAE rows testable"
+    if not gaps:
+        return [], [], testable
+    text = ", ".join(f"NLL - {v} {d:+.1f} ({_levels_text(table, k)})" for v, (d, k) in gaps.items())
+    return sorted(used), [("NLL alone is poor (below every + VAE row)", text,
+                           all(d < 0 for d, _ in gaps.values()))], testable  # fmt: skip
+
+
+def _family_pairs_where_averse(table: dict) -> tuple[list[int], list, str | None]:
     """"family + VAE >= family" judged per family, each at its own levels with beta >= 0.
 
     A family is testable where both its rows are reached with beta >= 0 in every seed; the
     claim holds if every testable family gains (mean over its levels), and is not testable when
-    no family is. Returns (the union of the levels used, [(claim, text, holds)] or []).
+    no family is. Returns (the union of the levels used, [(claim, text, holds)] or [],
+    "k of n families testable").
     """
     rows = {r["method"]: r for r in table["rows"]}
     used: set[int] = set()
@@ -241,13 +268,14 @@ def _family_pairs_where_averse(table: dict) -> tuple[list[int], list[tuple[str, 
         used |= set(keep)
         m = _means(table, keep)
         diffs[f] = (m[f + " + VAE"] - m[f], keep)
+    testable = f"{len(diffs)} of {len(diffs) + len(untestable)} families testable"
     if not diffs:
-        return [], []
+        return [], [], testable
     text = ", ".join(
         f"{f} {d:+.1f} ({_levels_text(table, k)})" for f, (d, k) in diffs.items()
     ) + (f"; no level with beta >= 0: {', '.join(untestable)}" if untestable else "")
     holds = all(d >= 0 for d, _ in diffs.values())
-    return sorted(used), [("family + VAE >= family", text, holds)]
+    return sorted(used), [("family + VAE >= family", text, holds)], testable
 
 
 def claim_records(metrics: dict) -> list[dict]:
@@ -264,8 +292,11 @@ def claim_records(metrics: dict) -> list[dict]:
             for claim, text, holds in whole:
                 keep = _risk_averse_levels(table, _claim_methods(claim, table))
                 averse = [c for c in _claim_checks(_means(table, keep), eval_set) if c[0] == claim]
+                testable = None
                 if claim.startswith("family + VAE"):  # each family on its own levels
-                    keep, averse = _family_pairs_where_averse(table)
+                    keep, averse, testable = _family_pairs_where_averse(table)
+                elif claim.startswith("NLL alone"):  # each + VAE row on its own levels
+                    keep, averse, testable = _nll_below_where_averse(table)
                 out.append(
                     {
                         "claim": claim,
@@ -277,6 +308,7 @@ def claim_records(metrics: dict) -> list[dict]:
                         "levels": _levels_text(table, keep),
                         "averse_text": averse[0][1] if keep and averse else "",
                         "averse": (averse[0][2] if averse else None) if keep else None,
+                        "testable": testable,
                     }
                 )
     return out
@@ -299,6 +331,8 @@ def lead_table(named: list[tuple[str, dict]]) -> list[str]:
             averse = _verdict(r["averse"])
             if r["averse"] is not None:
                 averse += f" ({r['levels']})"
+            if r.get("testable"):
+                averse += f"; {r['testable']}"
             lines.append(
                 f"| {claim} | {label} | {r['where']} | {averse} | {_verdict(r['whole'])} |"
             )
@@ -318,6 +352,8 @@ def compact_table(named: list[tuple[str, dict]]) -> list[str]:
             averse = _verdict(r["averse"])
             if r["averse"] is not None:
                 averse += f" at {r['levels']}"
+            if r.get("testable"):
+                averse += f" ({r['testable']})"
             cells.setdefault((r["claim"], r["where"]), {})[label] = (
                 f"{averse}; whole curve {_verdict(r['whole'])}"
             )
