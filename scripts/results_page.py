@@ -346,9 +346,11 @@ def compact_table(named: list[tuple[str, dict]]) -> list[str]:
     (``python scripts/results_page.py RUNS --out PAGE --readme-table`` prints it).
     """
     labels = [label for label, _ in named]
-    cells: dict[tuple[str, str], dict[str, str]] = {}
+    cells: dict[tuple[str, str], dict[str, str]] = {}  # (claim, set) -> run -> verdicts
     for label, m in named:
         for r in claim_records(m):
+            if r["crashes"] != "all crashes":  # the front page: all crashes; the rest on the page
+                continue
             averse = _verdict(r["averse"])
             if r["averse"] is not None:
                 averse += f" at {r['levels']}"
@@ -358,12 +360,15 @@ def compact_table(named: list[tuple[str, dict]]) -> list[str]:
                 f"{averse}; whole curve {_verdict(r['whole'])}"
             )
     lines = [
-        "| claim | set | " + " | ".join(labels) + " |",
+        "| claim | set (all crashes) | " + " | ".join(labels) + " |",
         "|:--|:--|" + "|".join(":--" for _ in labels) + "|",
     ]
-    for (claim, where), by in cells.items():
+    claims = list(dict.fromkeys(c for c, _ in cells))
+    for (claim, where), by in sorted(cells.items(), key=lambda kv: claims.index(kv[0][0])):
         lines.append(
-            f"| {claim} | {where} | " + " | ".join(by.get(lb, "not run") for lb in labels) + " |"
+            f"| {claim} | {where.split(',')[0]} | "
+            + " | ".join(by.get(lb, "not run") for lb in labels)
+            + " |"
         )
     return lines
 
