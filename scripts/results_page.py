@@ -213,7 +213,9 @@ def _claims(metrics: dict) -> list[str]:
     for rec in claim_records(metrics):
         rows.append(
             f"| {rec['claim']} | {rec['where']} | {rec['whole_text']} | "
-            f"{'yes' if rec['whole'] else 'no'} | {rec['levels']}: {rec['averse_text']} | "
+            f"{'yes' if rec['whole'] else 'no'} | "
+            + (f"{rec['levels']}: {rec['averse_text']}" if rec["averse_text"] else rec["levels"])
+            + f"{'; ' + rec['testable'] if rec.get('testable') else ''} | "
             f"{_verdict(rec['averse'])} |"
         )
     return rows if len(rows) > 2 else []
@@ -354,8 +356,9 @@ def compact_table(named: list[tuple[str, dict]]) -> list[str]:
             averse = _verdict(r["averse"])
             if r["averse"] is not None:
                 averse += f" at {r['levels']}"
-            if r.get("testable"):
-                averse += f" ({r['testable']})"
+            if r.get("testable"):  # "1 of 4 families testable" -> "1/4 families"
+                short = r["testable"].replace(" of ", "/").replace(" testable", "")
+                averse += f" ({short.replace(' + VAE rows', ' rows')})"
             cells.setdefault((r["claim"], r["where"]), {})[label] = (
                 f"{averse}; whole curve {_verdict(r['whole'])}"
             )
