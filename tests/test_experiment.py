@@ -230,6 +230,27 @@ def test_rerun_skips_every_finished_stage(tiny_run):
     assert _mtimes(out) == before
 
 
+def test_report_only_runs_no_stage_even_where_a_stage_would_redo_work(tiny_run, tmp_path):
+    """--report-only rewrites the report from the files: a lost prediction stays lost (a plain
+    rerun would predict it again), and a folder of no run is refused."""
+    cfg, out, report = tiny_run
+    run = Run(cfg, out)
+    path = run.prediction(0, "test_rearranged", "bbb+vae")
+    keep = path.read_bytes()
+    path.unlink()
+    try:
+        before = _mtimes(out)
+        again = reproduce(cfg, out, workers=1, progress=False, report_only=True)
+        assert _mtimes(out) == before and not path.exists()  # no data, model or prediction
+        rows = again["sets"]["test_rearranged"]["table"]["rows"]
+        assert "BBB + VAE" not in {r["method"] for r in rows}
+    finally:
+        path.write_bytes(keep)
+        reproduce(cfg, out, workers=1, progress=False, report_only=True)  # as it was
+    with pytest.raises(ValueError, match="report-only"):
+        reproduce(cfg, tmp_path / "empty", workers=1, progress=False, report_only=True)
+
+
 def test_a_lost_prediction_is_redone_alone_and_identically(tiny_run):
     cfg, out, _ = tiny_run
     run = Run(cfg, out)

@@ -45,6 +45,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="comma-separated encoder posteriors to evaluate instead of the file's (e.g. "
         "none,amortized,mcmc: the rows without the SMC ones)",
     )
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run no stage: rewrite the report of the run in --out from its files",
+    )
     p.add_argument("--list", action="store_true", help="list the builtin experiments and exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_scenarios_dir(p)
@@ -82,7 +87,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     with output_lock(args.out, "--out", "ppl-ood reproduce"):  # checked and written by one writer
         check_run_out(args.out)
         reproduce(cfg, args.out, seeds=args.seeds, workers=args.workers,
-                  progress=not args.no_progress)  # fmt: skip
+                  progress=not args.no_progress, report_only=args.report_only)  # fmt: skip
     print((args.out / "table.md").read_text())
     print(f"ppl-ood reproduce: {cfg.name} ({cfg.preset}) in {time.perf_counter() - t0:.0f} s; "
           f"run folder {args.out}", file=sys.stderr)  # fmt: skip

@@ -31,6 +31,7 @@ def reproduce(
     seeds: int = 1,
     workers: int = 2,
     progress: bool = True,
+    report_only: bool = False,
 ) -> dict:
     """Run (or resume) the experiment into ``out`` and write its report.
 
@@ -41,6 +42,11 @@ def reproduce(
             interval over seeds when >= 2.
         workers: Worker processes for generation, training and prediction.
         progress: Show tqdm bars.
+        report_only: Run no stage: rewrite the report (tables, figures, ``metrics.json``) from
+            the files already in ``out`` with this code, whatever changed since they were made
+            (a run folder's data, and so its checkpoints, are tied to the simulator code, so a
+            plain rerun after a change to it would make them again). ``out`` must hold a run
+            of these settings.
 
     Returns:
         The report (what ``metrics.json`` holds).
@@ -64,6 +70,14 @@ def reproduce(
     with output_lock(run.root, "--out", "ppl-ood reproduce"):  # one writer per run folder
         set_engine(cfg.backend, cfg.ray_address or None)
         try:
+            if report_only:
+                if not (run.root / "config.json").is_file():
+                    raise ValueError(
+                        f"out (--out): {run.root} holds no run of `ppl-ood reproduce`; "
+                        "--report-only rewrites the report of an existing run folder"
+                    )
+                run.write_config()  # refuses a folder of other settings
+                return write_report(run)
             run.write_config()
             run.data()
             for seed in range(seeds):
