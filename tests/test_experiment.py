@@ -113,6 +113,15 @@ def test_unknown_experiment_and_preset_list_the_valid_ones(tmp_path):
         load_experiment(bad, "quick")
 
 
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_a_non_finite_setting_is_refused_when_the_file_is_loaded(tmp_path, value):
+    """`lr = nan` in a TOML was refused only after the data stage (issue 24)."""
+    mine = tmp_path / "mine.toml"
+    mine.write_text(f"[experiment]\nextends = 'textures'\n[common]\nlr = {value}\n")
+    with pytest.raises(ValueError, match=r"\[common\]: key 'lr' must be a finite number"):
+        load_experiment(mine, "quick")
+
+
 def test_extends_merges_over_a_builtin_experiment(tmp_path):
     mine = tmp_path / "mine.toml"
     mine.write_text("[experiment]\nextends = 'textures_dense'\nname = 'mine'\n"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,8 @@ def _coerce(key: str, value: Any, where: str) -> Any:
     if kind in ("float", float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"{where}: key {key!r} must be a number, got {value!r}")
+        if not math.isfinite(value):  # checked when the file is loaded, before any stage
+            raise ValueError(f"{where}: key {key!r} must be a finite number, got {value!r}")
         return float(value)
     if not isinstance(value, str):
         raise ValueError(f"{where}: key {key!r} must be a string, got {value!r}")
