@@ -207,20 +207,9 @@ def latent_map_file(run: Run) -> str | None:
 
 
 def _training_curves(run: Run) -> dict[str, dict]:
-    """``seed_<s>/<model>`` -> the training record of every checkpoint of the run."""
-    from ppl_ood.checkpoint import CheckpointError, read_metadata
-
-    out = {}
-    for s in run.all_seeds():
-        recon = [Row(f, "amortized", recon=True).model for f in run.cfg.recon_families]
-        for m in ["vae", *run.cfg.families, *recon]:
-            try:
-                rec = read_metadata(run.checkpoint(s, m)).get("record") or {}
-            except (CheckpointError, OSError, ValueError):
-                continue
-            if rec.get("val_losses"):
-                out[f"seed_{s}/{m}"] = rec
-    return out
+    """``seed_<s>/<model>`` -> the training record of every checkpoint with a learning curve."""
+    metas = run.checkpoint_metadata().items()
+    return {k: m["record"] for k, m in metas if (m.get("record") or {}).get("val_losses")}
 
 
 def write_figures(run: Run, sets: dict, latent_map: Any = None) -> dict[str, str]:

@@ -169,33 +169,25 @@ def training_records(run: Run) -> dict[str, dict]:
     stopping, not the cap, ended training; a bootstrap ensemble only when every member stopped).
     A model whose checkpoint is missing or unreadable is left out.
     """
-    from ppl_ood.checkpoint import CheckpointError, read_metadata
-
     out = {}
-    for s in run.all_seeds():
-        recon = [Row(f, "amortized", recon=True).model for f in run.cfg.recon_families]
-        for m in ["vae", *run.cfg.families, *recon]:
-            try:
-                meta = read_metadata(run.checkpoint(s, m))
-            except (CheckpointError, OSError, ValueError):
-                continue
-            rec = meta.get("record") or {}
-            if rec.get("seconds") is None:
-                continue
-            run_epochs = int(rec.get("epochs_run", 0))
-            best = int(rec.get("best_epoch", -1)) + 1
-            out[f"seed_{s}/{m}"] = {
-                "seconds": float(rec["seconds"]),
-                "epochs_run": run_epochs,
-                "epochs": (meta.get("train_config") or {}).get("epochs"),
-                "best_epoch": best,
-                "stopped_early": bool(rec.get("stopped_early", False)),
-                # what early stopping threw away: the epochs after the kept one
-                "epochs_after_best": max(0, run_epochs - best),
-                "seconds_after_best": float(rec["seconds"]) * max(0, run_epochs - best)
-                / max(1, run_epochs),
-                "patience_keeps_epoch": patience_keeps_epoch(rec),
-            }
+    for key, meta in run.checkpoint_metadata().items():
+        rec = meta.get("record") or {}
+        if rec.get("seconds") is None:
+            continue
+        run_epochs = int(rec.get("epochs_run", 0))
+        best = int(rec.get("best_epoch", -1)) + 1
+        out[key] = {
+            "seconds": float(rec["seconds"]),
+            "epochs_run": run_epochs,
+            "epochs": (meta.get("train_config") or {}).get("epochs"),
+            "best_epoch": best,
+            "stopped_early": bool(rec.get("stopped_early", False)),
+            # what early stopping threw away: the epochs after the kept one
+            "epochs_after_best": max(0, run_epochs - best),
+            "seconds_after_best": float(rec["seconds"]) * max(0, run_epochs - best)
+            / max(1, run_epochs),
+            "patience_keeps_epoch": patience_keeps_epoch(rec),
+        }
     return out
 
 

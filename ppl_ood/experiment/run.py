@@ -73,6 +73,25 @@ class Run(RunLayout):
             },
         )
 
+    def checkpoint_metadata(self) -> dict[str, dict]:
+        """``seed_<s>/<model>`` -> the checkpoint metadata of every model of every finished seed.
+
+        Models: the VAE, every family, the rows trained on reconstructions. A missing or
+        unreadable checkpoint is left out (the report and its figures read what exists).
+        """
+        from ppl_ood.checkpoint import CheckpointError, read_metadata
+        from ppl_ood.experiment.layout import Row
+
+        out = {}
+        for s in self.all_seeds():
+            recon = [Row(f, "amortized", recon=True).model for f in self.cfg.recon_families]
+            for m in ["vae", *self.cfg.families, *recon]:
+                try:
+                    out[f"seed_{s}/{m}"] = read_metadata(self.checkpoint(s, m))
+                except (CheckpointError, OSError, ValueError):
+                    continue
+        return out
+
     def mark_done(self, seed: int) -> None:
         """Record in ``config.json`` that every prediction of ``seed`` is finished."""
         path = self.root / "config.json"

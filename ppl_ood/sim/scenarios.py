@@ -110,15 +110,11 @@ class EnvSpec:
         """This environment with its plan drawn ``scale`` times larger (the ``scale`` key).
 
         Wall points, object positions and spawn rectangles are multiplied; sizes, heights and
-        textures are kept (how the scale of a built-in scenario was chosen, docs/data.md).
+        textures are kept (how the scale of a built-in scenario was chosen, docs/data.md). The
+        same code as a file's ``scale`` key: the config is validated again with it.
         """
         d = self.to_dict()
-        cfg = d["config"]
-        for w in cfg["walls"]:
-            w["points"] = [[scale * x, scale * y] for x, y in w["points"]]
-        for o in cfg["objects"]:
-            o["pose"] = [scale * o["pose"][0], scale * o["pose"][1], o["pose"][2]]
-        cfg["spawn"] = [[scale * v for v in r] for r in cfg["spawn"]]
+        d["config"]["scale"] = scale
         return EnvSpec.from_dict(d)
 
     @classmethod
