@@ -7,6 +7,9 @@ import random
 import numpy as np
 import pytest
 
+#: The fault suites' shared fixtures (``made``: a tiny dataset, predictor and VAE).
+pytest_plugins = ["faults"]
+
 
 @pytest.fixture(autouse=True)
 def _seed_and_clean():
