@@ -90,10 +90,33 @@ def machine_record() -> dict:
         "amx_bf16": "amx_bf16" in flags,
         "avx512_bf16": "avx512_bf16" in flags,
         "avx2": "avx2" in flags,
+        # the kernels torch dispatches to (ATEN_CPU_CAPABILITY lowers it) and the oneDNN build
+        "isa": torch.backends.cpu.get_cpu_capability(),
         "torch": torch.__version__,
         "mkldnn": bool(torch.backends.mkldnn.is_available()),
+        "onednn": onednn_version(),
         "threads": torch.get_num_threads(),
     }
+
+
+def onednn_version() -> str | None:
+    """The oneDNN (MKL-DNN) version torch was built with, e.g. ``"3.12.0"`` (None if absent)."""
+    import re
+
+    import torch
+
+    found = re.search(r"MKL-DNN v(\d+(?:\.\d+)*)", torch.__config__.show())
+    return found.group(1) if found else None
+
+
+def numerics_key(record: dict | None = None) -> tuple:
+    """What makes two machines' floating-point results byte-identical: CPU, kernels, builds.
+
+    Two records with equal keys ran the same code paths (the same CPU model, the same torch
+    dispatch and oneDNN build, the same thread count); results differ across keys.
+    """
+    r = machine_record() if record is None else record
+    return tuple(r.get(k) for k in ("cpu", "isa", "torch", "onednn", "threads"))
 
 
 def native_bf16(device_type: str = "cpu") -> bool:

@@ -418,7 +418,10 @@ def build_page(runs: list[Path], out: Path, notes: Path | None = None) -> str:
         machine = json.loads(conf_path.read_text()).get("machine") if conf_path.is_file() else None
         where = (
             f" on {machine['cpu']} ({machine['cpus']} CPUs; AMX-BF16 "
-            f"{'yes' if machine['amx_bf16'] else 'no'}; torch {machine['torch']})"
+            f"{'yes' if machine['amx_bf16'] else 'no'}; "
+            + (f"kernels {machine['isa']}; " if machine.get("isa") else "")
+            + f"torch {machine['torch']}"
+            + (f", oneDNN {machine['onednn']})" if machine.get("onednn") else ")")
             if machine
             else " (machine not recorded in this run folder)"
         )

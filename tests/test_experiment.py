@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -425,3 +426,67 @@ def test_early_stopping_replayed_on_a_curve_says_what_a_smaller_patience_keeps(t
     rec = report["training"]["seed_0/vae"]
     assert rec["epochs_after_best"] == rec["epochs_run"] - rec["best_epoch"]
     assert "what early stopping threw away" in (out / "table.md").read_text()
+
+
+# ------------------------------------------------------------- numerics pinned (issue 24, item 9)
+#: The tiny run's scores as recorded, with the machine that recorded them. Rewrite it with
+#: ``PPL_OOD_RECORD_TINY=1 pytest tests/test_experiment.py -k pinned`` after a change that is
+#: meant to move the numerics, and say why in the commit message.
+TINY_RECORD = Path(__file__).parent / "reference" / "tiny_scores.json"
+
+#: The scores pinned, per set, row and seed (the counts must be equal exactly).
+PINNED = ("auroc_2s", "aupr_2s", "brier_mean", "ece_mean", "ttc_std_mean")
+COUNTS = ("n_motions", "n_crashes_2s")
+
+#: Absolute tolerances. On the recording machine's numerics (``numerics_key``: CPU, torch's
+#: kernels, oneDNN, threads) results are byte-identical run to run, so the scores must agree to
+#: float precision. Elsewhere training sums in another order; the spread of the tiny run's scores
+#: measured between this machine's AVX-512 and AVX2 code paths (docs/operations.md,
+#: "Reproducibility") is well inside these bounds, which are loose on purpose: they catch a
+#: change of numerics in kind (a broken loss, constant predictions), not one ulp.
+SAME_MACHINE_ATOL = 1e-9
+OTHER_MACHINE_ATOL = {"auroc_2s": 0.15, "aupr_2s": 0.15, "brier_mean": 0.05, "ece_mean": 0.1,
+                      "ttc_std_mean": 0.05}  # fmt: skip
+
+
+def _pinned_scores(out) -> dict:
+    metrics = json.loads((out / "metrics.json").read_text())
+    return {
+        f"{set_name}/{row}/{i}": {k: entry[k] for k in (*PINNED, *COUNTS) if k in entry}
+        for set_name, block in sorted(metrics["sets"].items())
+        for row, per_seed in sorted(block["scores"].items())
+        for i, entry in enumerate(per_seed)
+    }
+
+
+def test_the_tiny_runs_scores_are_pinned(tiny_run):
+    """A change in numerics cannot pass unnoticed: the tiny run's scores against the record."""
+    import os
+
+    from ppl_ood.inference.precision import machine_record, numerics_key
+
+    _, out, _ = tiny_run
+    scores = _pinned_scores(out)
+    if os.environ.get("PPL_OOD_RECORD_TINY"):
+        record = {"machine": machine_record(), "scores": scores}
+        TINY_RECORD.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+        pytest.skip(f"recorded {TINY_RECORD}")
+    record = json.loads(TINY_RECORD.read_text())
+    assert set(scores) == set(record["scores"]), "the run's sets or rows changed"
+    same = numerics_key(record["machine"]) == numerics_key()
+    where = f"{'same' if same else 'other'} numerics as the record's {record['machine']['cpu']}"
+    worst = {}
+    for key, got in scores.items():
+        want = record["scores"][key]
+        assert set(got) == set(want), f"{key}: scores {sorted(got)} against {sorted(want)}"
+        for k in COUNTS:
+            assert got.get(k) == want.get(k), f"{key} {k}: {got.get(k)} against {want.get(k)}"
+        for k in set(PINNED) & set(got):
+            tol = SAME_MACHINE_ATOL if same else OTHER_MACHINE_ATOL[k]
+            diff = abs(got[k] - want[k])
+            worst[k] = max(worst.get(k, 0.0), diff)
+            assert diff <= tol, (
+                f"{key} {k}: {got[k]:.6f} against the record's {want[k]:.6f} (tolerance {tol}, "
+                f"{where})"
+            )
+    print("largest differences from the record:", json.dumps(worst))
