@@ -11,20 +11,35 @@ and a resumed CUDA run continues the CPU stream only.
 
 from __future__ import annotations
 
+import re
+
 import torch
 
 #: The values of ``--device``.
 DEVICES = ("cpu", "cuda", "auto")
 
 
+#: A device name: one of :data:`DEVICES`, or ``cuda:K`` with ``K`` a GPU index (digits only).
+_NAME = re.compile(r"(cpu|cuda|auto|cuda:[0-9]{1,4})")
+
+
+def is_device_name(name: object) -> bool:
+    """Whether ``name`` is a whole device name: ``cpu``, ``cuda``, ``cuda:K`` or ``auto``."""
+    return isinstance(name, str) and _NAME.fullmatch(name) is not None
+
+
 def check_device_name(name: object, arg: str = "--device") -> str:
     """Return ``name`` if it names a device (``cpu``, ``cuda``, ``cuda:K``, ``auto``), else raise.
 
-    Only the name: whether the device is here is :func:`resolve_device`'s question.
+    The whole name is checked (``cuda:abc`` or ``cuda:-1`` is not one), so a bad name is refused
+    before any work, also where the device is another machine's (a Ray cluster). Only the name:
+    whether the device is here is :func:`resolve_device`'s question.
     """
-    ok = isinstance(name, str) and (name in DEVICES or name.startswith("cuda:"))
-    if not ok:
-        raise ValueError(f"{arg}: must be one of {list(DEVICES)} (or cuda:K), got {name!r}")
+    if not is_device_name(name):
+        raise ValueError(
+            f"{arg}: must be one of {list(DEVICES)} or cuda:K (K a GPU index: 0, 1, ...), "
+            f"got {name!r}"
+        )
     return name
 
 
@@ -46,7 +61,14 @@ def resolve_device(name: str | torch.device = "cpu", arg: str = "--device") -> t
             f"{arg}: {name} is not available here (torch.cuda.is_available() is False: no GPU, "
             f"or a CPU build of torch); pass {arg} cpu or {arg} auto"
         )
-    return torch.device(name)
+    device = torch.device(name)
+    count = torch.cuda.device_count() if device.type == "cuda" else 0
+    if device.index is not None and device.index >= count:
+        raise ValueError(
+            f"{arg}: {name} is not here (this machine has {count} GPU(s): cuda:0 to "
+            f"cuda:{count - 1}); pass {arg} cuda or {arg} cuda:K with K < {count}"
+        )
+    return device
 
 
 def to_device(device: torch.device, *tensors: torch.Tensor | None) -> tuple:

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from ppl_ood.checkpoint import META_FILE, load_checkpoint, save_checkpoint
+from ppl_ood.checkpoint import META_FILE, CheckpointError, load_checkpoint, save_checkpoint
 from ppl_ood.inference.device import rng_devices
 from ppl_ood.inference.optim import FusedAdam
 from ppl_ood.inference.precision import autocast
@@ -91,6 +91,13 @@ class _Run:
         save_checkpoint(resume_dir, tensors, meta)
 
     def load(self, resume_dir: Path) -> None:
+        """Continue from the resume state in ``resume_dir`` (weights, Adam, RNG, record).
+
+        Raises:
+            ValueError: If it is the state of another kind of run or model.
+            CheckpointError: If it is damaged: a tensor of the wrong shape or dtype (a bad
+                ``rng.torch``), a missing tensor or field, a record that does not parse.
+        """
         tensors, meta = load_checkpoint(resume_dir)
         kind = self.record.kind
         if meta.get("kind") != "resume" or meta.get("target_kind") != kind:
@@ -104,16 +111,50 @@ class _Run:
                 f"resume: {resume_dir} lacks parameters {missing} of this model (another model "
                 "configuration); pass resume=False or another out_dir"
             )
+        try:
+            self._restore(tensors, meta)
+        except (KeyError, TypeError, ValueError, RuntimeError) as err:
+            raise CheckpointError(
+                f"resume: the resume state {resume_dir} is damaged ({type(err).__name__}: "
+                f"{err}); start the run again (`ppl-ood train ... --overwrite` instead of "
+                "--resume, or resume=False)"
+            ) from None
+
+    def _restore(self, tensors: dict[str, Tensor], meta: dict) -> None:
+        """Put a resume state's tensors and record in place; every part checked first."""
+        rng = tensors["rng.torch"]
+        want = torch.get_rng_state()
+        if rng.dtype != want.dtype or rng.shape != want.shape:
+            raise ValueError(
+                f"rng.torch is {str(rng.dtype).replace('torch.', '')}{list(rng.shape)}, not "
+                f"the generator state uint8{list(want.shape)}"
+            )
+        for k, p in self.params.items():
+            for name in (f"param.{k}", f"best.{k}"):
+                t = tensors[name]
+                if t.shape != p.shape or t.dtype != p.dtype:
+                    raise ValueError(f"{name} has shape {list(t.shape)}, not {list(p.shape)}")
+        record = TrainRecord.from_dict(meta["record"])
+        done = record.epochs_run
+        if isinstance(done, bool) or not isinstance(done, int) or done < 0:
+            raise ValueError(f"record.epochs_run is {done!r}, not a count of epochs")
+        if not (isinstance(record.losses, list) and isinstance(record.val_losses, list)):
+            raise ValueError("record.losses / val_losses are not lists")
+        if len(record.losses) != done or len(record.val_losses) != done:
+            raise ValueError(f"the record's loss curves do not have its {done} epochs")
+        bad = meta["bad_epochs"]
+        if isinstance(bad, bool) or not isinstance(bad, int) or bad < 0:
+            raise ValueError(f"bad_epochs is {bad!r}, not a count")
+        torch.set_rng_state(rng)  # before any parameter changes: an invalid state fails here
         with torch.no_grad():
             for k, p in self.params.items():
                 p.copy_(tensors[f"param.{k}"])
                 self.best[k] = tensors[f"best.{k}"].clone()
         optim_state = {k[len("optim.") :]: v for k, v in tensors.items() if k.startswith("optim.")}
         self.optim.load_state_tensors(optim_state, self.params)
-        torch.set_rng_state(tensors["rng.torch"])
-        self.record = TrainRecord.from_dict(meta["record"])
+        self.record = record
         self.record.resumed_from = self.record.epochs_run
-        self.bad = int(meta["bad_epochs"])
+        self.bad = bad
 
 
 def fit_svi(

@@ -60,12 +60,26 @@ class FusedAdam(PyroOptim):
         return out
 
     def load_state_tensors(self, tensors: dict[str, Tensor], params: dict[str, Tensor]) -> None:
-        """Stage saved state for ``params`` (``name -> param``); used at their first step."""
+        """Stage saved state for ``params`` (``name -> param``); used at their first step.
+
+        Raises:
+            ValueError: If a moment (``exp_avg``, ``exp_avg_sq``) has not its parameter's shape,
+                or ``step`` is not one number (a damaged state; nothing is staged then).
+        """
+        staged = {}
         for name, p in params.items():
             st = {
                 k[len(name) + 1 :]: v.clone()
                 for k, v in tensors.items()
                 if k.startswith(name + ".") and "." not in k[len(name) + 1 :]
             }
+            for key, v in st.items():
+                if key == "step" and v.numel() != 1:
+                    raise ValueError(f"optim.{name}.step has {v.numel()} values, not one")
+                if key != "step" and v.shape != p.shape:
+                    raise ValueError(
+                        f"optim.{name}.{key} has shape {list(v.shape)}, not {list(p.shape)}"
+                    )
             if st:
-                self._pending[id(p)] = st
+                staged[id(p)] = st
+        self._pending.update(staged)

@@ -13,6 +13,7 @@ import math
 import operator
 from dataclasses import dataclass, field
 
+from ppl_ood.inference.device import is_device_name
 from ppl_ood.inference.precision import resolve_precision
 
 
@@ -71,10 +72,8 @@ class TrainConfig:
         if p is not None and (isinstance(p, bool) or not isinstance(p, int) or p < 1):
             raise ValueError(f"patience: must be a positive integer or None, got {p!r}")
         self.precision = resolve_precision(self.precision, training=True).value
-        dev = self.device
-        named = isinstance(dev, str) and (dev in ("cpu", "cuda", "auto") or dev.startswith("cuda:"))
-        if not named:
-            raise ValueError(f"device: must be cpu, cuda, cuda:K or auto, got {dev!r}")
+        if not is_device_name(self.device):  # the whole name (cuda:abc is not one)
+            raise ValueError(f"device: must be cpu, cuda, cuda:K or auto, got {self.device!r}")
         try:
             self.seed = operator.index(self.seed)  # int or numpy integer
         except TypeError:

@@ -155,8 +155,19 @@ def read_metadata(path: str | Path) -> dict:
         raise CheckpointError(
             f"checkpoint: {meta_path} is not valid JSON ({e}); refusing it"
         ) from None
+    except RecursionError:  # e.g. [[[[...]]]] a hundred thousand deep
+        raise CheckpointError(
+            f"checkpoint: {meta_path} is nested too deeply to be a checkpoint's metadata "
+            "(damaged or crafted); refusing it: re-train, or restore the file"
+        ) from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"checkpoint: {meta_path} does not hold a JSON object")
+    if _depth(meta) > MAX_META_DEPTH:
+        raise CheckpointError(
+            f"checkpoint: {meta_path} is nested more than {MAX_META_DEPTH} levels deep, which "
+            "no checkpoint's metadata is (damaged or crafted); refusing it: re-train, or "
+            "restore the file"
+        )
     version = meta.get("format_version")
     if version != FORMAT_VERSION:
         raise CheckpointError(
@@ -164,12 +175,33 @@ def read_metadata(path: str | Path) -> dict:
             f"format_version {FORMAT_VERSION} only (re-train or convert the checkpoint)"
         )
     seal = meta.get("meta_sha256")  # absent in checkpoints written before the seal existed
-    if seal is not None and seal != metadata_sha256(meta):
+    try:
+        matches = seal is None or seal == metadata_sha256(meta)
+    except (RecursionError, TypeError, ValueError):  # too deep to hash, or not JSON's types
+        matches = False
+    if not matches:
         raise CheckpointError(
             f"checkpoint: {meta_path} does not match its meta_sha256 (corrupted, or edited by "
             "hand); refusing it: re-train, or restore the file"
         )
     return meta
+
+
+#: The deepest nesting of lists and objects a ``meta.json`` may have (a real one has about 6).
+MAX_META_DEPTH = 64
+
+
+def _depth(obj: Any) -> int:
+    """The nesting depth of JSON lists and objects in ``obj`` (walked without recursion)."""
+    deepest, stack = 0, [(obj, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (dict, list)):
+            deepest = max(deepest, depth)
+            if depth <= MAX_META_DEPTH:  # deeper is refused anyway: stop walking
+                stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict)
+                                                      else item))  # fmt: skip
+    return deepest
 
 
 def load_checkpoint(path_dir: str | Path) -> tuple[dict, dict]:

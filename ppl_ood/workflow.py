@@ -167,8 +167,9 @@ def train_from_files(
         files = [str(f) for f in files]
         prov = provenance(files)
         refuse_duplicates(prov["files"])
+        kind = "vae" if isinstance(model, VAE) else f"family:{model.family_name}"
         check_resume(out, resume, _resume_request(model, cfg, prov, val_fraction, recon_vae),
-                     force=force_resume, restart=restart_on_mismatch)  # fmt: skip
+                     force=force_resume, restart=restart_on_mismatch, kind=kind)  # fmt: skip
         train, val = load_rows(files).split(val_fraction, seed=cfg.seed)
         if recon_vae:
             from ppl_ood.models.io import load_vae
@@ -357,7 +358,11 @@ def _resume_request(model: Any, cfg: Any, prov: dict, val_fraction: float, recon
 
 
 def refuse_duplicates(files: list[dict]) -> None:
-    """Refuse a motions file given twice, by real path or by content (SHA-256).
+    """Refuse a motions file given twice, by real path or by content, or two that share motions.
+
+    Two files share motions when they hold draws of one scenario, environment and seed (and
+    the same spawn key, :func:`ppl_ood.data.identity.shares_motions`): a 120- and a 240-motion
+    file of ``textures/train_a`` with seed 0 start with the same 120 motions.
 
     Args:
         files: ``[{"path": ..., "sha256": ...}, ...]`` (:func:`~ppl_ood.checkpoint.provenance`).
@@ -365,6 +370,9 @@ def refuse_duplicates(files: list[dict]) -> None:
     Raises:
         ValueError: Naming both paths: the same motions would be in training and validation.
     """
+    from ppl_ood.data.identity import shares_motions
+    from ppl_ood.data.storage import read_attrs
+
     seen: dict[str, str] = {}
     for f in files:
         for key in (str(Path(f["path"]).resolve()), f["sha256"]):
@@ -377,45 +385,195 @@ def refuse_duplicates(files: list[dict]) -> None:
                     "train"
                 )
             seen[key] = f["path"]
+    attrs = [(f["path"], read_attrs(f["path"])) for f in files if Path(f["path"]).is_file()]
+    for i, (path, a) in enumerate(attrs):
+        for other, b in attrs[:i]:
+            if shares_motions(a, b):
+                raise ValueError(
+                    f"--data: {path} and {other} hold motions of one environment "
+                    f"({a['scenario']}/{a['env_name']}) drawn with one seed ({a['seed']}) and "
+                    "spawn key, so they share motions (the start of the same random stream), "
+                    "which would be in training and in validation; give only the larger file, "
+                    "or generate the other with another --seed"
+                )
+
+
+def refuse_resume_out(out: str | Path, arg: str = "--out") -> None:
+    """Refuse a training output that is a run's resume state or lies inside a checkpoint.
+
+    A resume state (``DIR/resume``, its ``meta.json`` of kind ``resume``) belongs to the run in
+    ``DIR``: training into it would turn that run's state into another model. So is refused any
+    ``out`` whose ``meta.json`` says ``resume``, any ``out`` named ``resume`` beside a training
+    run (its parent holds ``meta.json`` or ``train_request.json``), and any ``out`` inside a
+    checkpoint folder (an ensemble's ``members/member_KKK`` included).
+
+    Raises:
+        ValueError: Naming ``arg``, the folder and what to do instead.
+    """
+    import json
+
+    from ppl_ood.checkpoint import META_FILE
+    from ppl_ood.inference.fit import RESUME_DIR
+
+    out = Path(out)
+    real = out.expanduser().resolve()
+    kind = None
+    if (out / META_FILE).is_file():
+        try:
+            kind = json.loads((out / META_FILE).read_text(encoding="utf-8")).get("kind")
+        except (OSError, UnicodeDecodeError, RecursionError, ValueError, AttributeError):
+            kind = None
+    parent = real.parent
+    beside_run = (parent / META_FILE).is_file() or (parent / REQUEST_FILE).is_file()
+    if kind == "resume" or (real.name == RESUME_DIR and beside_run):
+        raise ValueError(
+            f"{arg}: {out} is the resume state of the training run in {parent}, not a "
+            f"checkpoint folder; continue that run with `{arg} {parent} --resume`, or choose "
+            f"another {arg} (nothing was written)"
+        )
+    for folder in real.parents:
+        if (folder / META_FILE).is_file():
+            raise ValueError(
+                f"{arg}: {out} lies inside the checkpoint {folder}; training there would mix "
+                f"two models: choose another {arg} (nothing was written)"
+            )
+
+
+def resume_states(out: str | Path) -> list[Path]:
+    """The resume states in a checkpoint folder: ``out/resume``, or each ensemble member's."""
+    from ppl_ood.checkpoint import META_FILE
+    from ppl_ood.inference.ensemble import MEMBERS_DIR
+    from ppl_ood.inference.fit import RESUME_DIR
+
+    out = Path(out)
+    found = [out / RESUME_DIR] if (out / RESUME_DIR / META_FILE).is_file() else []
+    if (out / MEMBERS_DIR).is_dir():
+        found += sorted(p.parent for p in (out / MEMBERS_DIR).glob(f"*/{RESUME_DIR}/{META_FILE}"))
+    return found
+
+
+def _drop_resume_states(out: Path) -> None:
+    """Remove every resume state of ``out`` (the top one and the ensemble members' folders)."""
+    import shutil
+
+    from ppl_ood.inference.ensemble import MEMBERS_DIR
+    from ppl_ood.inference.fit import RESUME_DIR
+
+    for folder in (out / RESUME_DIR, out / MEMBERS_DIR):
+        if folder.is_dir() and not folder.is_symlink():
+            shutil.rmtree(folder)
+
+
+def _resume_problem(out: Path, request: dict, kind: str | None, force: bool) -> str | None:
+    """Why ``--resume`` must not continue in ``out`` (None: it may, or there is nothing to resume).
+
+    A resume needs the run's request (``train_request.json``) and, where there is a resume
+    state, a state of this kind; a finished checkpoint of other settings is never continued
+    (``--overwrite`` replaces it). ``force`` lets a resume state of other settings (or without
+    a request) be continued, never one of another kind, and never a finished checkpoint
+    without a resume state.
+    """
+    import json
+
+    from ppl_ood.checkpoint import META_FILE, CheckpointError, read_metadata
+
+    states = resume_states(out)
+    finished = (out / META_FILE).is_file()
+    if not states and not finished:
+        return None  # a new folder, or a run killed before its first epoch: nothing to mix
+    what = "a finished checkpoint" if finished else "an interrupted training run"
+    again = "pass --overwrite (instead of --resume) to train it again from the start"
+    for state in states[:1] if kind is not None else []:
+        try:
+            got = read_metadata(state).get("target_kind")
+        except (CheckpointError, OSError) as err:
+            return f"--resume: the resume state {state} is damaged ({err}); {again}"
+        if state.parent == out and got != kind:
+            return (
+                f"--resume: {out} holds the resume state of a {got!r} run, not of a {kind!r} "
+                f"run; {again}, or choose another --out"
+            )
+    side = out / REQUEST_FILE
+    can_force = "" if not states else ", or --force-resume to continue anyway"
+    if not side.is_file():
+        if force and states:
+            return None
+        return (
+            f"--resume: {out} holds {what} but no {REQUEST_FILE}, so whether it was started "
+            f"with these settings and data cannot be checked; {again}{can_force}"
+        )
+    try:
+        old = json.loads(side.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, RecursionError, ValueError):
+        old = None
+    if not isinstance(old, dict):
+        if force and states:
+            return None
+        return f"--resume: {side} is not readable JSON (damaged); {again}{can_force}"
+    try:
+        diff = _differences(old, request)
+    except RecursionError:  # nested deeper than any request: a crafted or damaged file
+        diff = [f"{REQUEST_FILE}: nested too deeply to be a request"]
+    if not diff or (force and states):
+        return None
+    if finished and not states:
+        return (
+            f"--resume: {out} holds {what} of other settings or data ({'; '.join(diff)}) and "
+            "no resume state to continue; pass --overwrite (instead of --resume) to replace "
+            "it, or choose another --out"
+        )
+    return (
+        f"--resume: {out} holds {what} started with other settings or data "
+        f"({'; '.join(diff)}); train into another --out, {again}{can_force}"
+    )
 
 
 def check_resume(
-    out: str | Path, resume: bool, request: dict, force: bool = False, restart: bool = False
+    out: str | Path,
+    resume: bool,
+    request: dict,
+    force: bool = False,
+    restart: bool = False,
+    kind: str | None = None,
 ) -> None:
     """Refuse to resume a run of other settings; record this run's request in ``out``.
 
     The request (model options, training settings, data checksums, validation share, the VAE
     of a recon-trained predictor) is written to ``out/train_request.json`` before training. A
-    resumed call compares it with the stored one and names what differs.
+    resumed call compares it with the stored one and names what differs; it refuses a folder
+    with a resume state or a finished checkpoint but no request file (what the run was cannot
+    be checked), a resume state of another ``kind``, and a finished checkpoint of other
+    settings (only a fresh start, ``--overwrite``, replaces it). A call that does not resume
+    removes the resume states left in ``out``, so that they are never continued under this
+    run's request.
+
+    Args:
+        out: The checkpoint folder.
+        resume: Continue the run in ``out``.
+        request: This run's request (:func:`_resume_request`).
+        force: ``--force-resume``: continue a resume state even of other settings.
+        restart: Instead of refusing, drop the other run's resume states and start over.
+        kind: The record kind of this run (``vae``, ``family:<name>``), checked against a
+            resume state's ``target_kind``.
 
     Raises:
-        ValueError: On a difference, unless ``force`` (``--force-resume``: continue) or
-            ``restart`` (remove the other run's resume state and start over).
+        ValueError: On an ``out`` that is a resume state (:func:`refuse_resume_out`), or a
+            resume that would mix runs (unless ``restart``).
     """
-    import json
-    import shutil
-
     from ppl_ood.atomic import write_json_atomic
-    from ppl_ood.inference.fit import RESUME_DIR
 
     out = Path(out)
-    side = out / REQUEST_FILE
-    if resume and (out / RESUME_DIR).is_dir() and side.is_file() and not force:
-        try:
-            old = json.loads(side.read_text())
-        except (OSError, ValueError):
-            old = {}
-        diff = _differences(old, request)
-        if diff and restart:
-            shutil.rmtree(out / RESUME_DIR)
-        elif diff:
-            raise ValueError(
-                f"--resume: {out} holds a run started with other settings or data "
-                f"({'; '.join(diff)}); train into another --out, drop --resume to start over, "
-                "or pass --force-resume to continue anyway"
-            )
+    refuse_resume_out(out)
+    if resume:
+        problem = _resume_problem(out, request, kind, force)
+        if problem and restart:
+            _drop_resume_states(out)
+        elif problem:
+            raise ValueError(problem)
+    else:
+        _drop_resume_states(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(side, request)
+    write_json_atomic(out / REQUEST_FILE, request)
 
 
 def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:

@@ -88,5 +88,6 @@ def test_train_and_predict_end_to_end(tmp_path, capsys, tiny_h5):
             assert {"log_evidence", "num_temperatures", "ess_min"} <= set(row["smc"])
     assert (tmp_path / "pred_mcmc.mcmc" / "chunk_000" / "mcmc.nc").exists()
     assert (tmp_path / "pred_smc.smc" / "chunk_000" / "smc.json").exists()
-    code, err = run([*argv[:-2], "--encoder", "none", "--mcmc-warmup", 4], capsys)
+    argv[argv.index("--encoder") + 1] = "none"  # the last argv (mcmc) ends in --mcmc-warmup 4
+    code, err = run(argv, capsys)
     assert code == 2 and "--mcmc-warmup: only for --encoder mcmc" in err

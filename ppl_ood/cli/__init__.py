@@ -3,7 +3,9 @@
 Each area registers its own sub-commands (``ppl_ood.cli.data`` for the simulator and datasets,
 ``ppl_ood.cli.models`` for training and prediction, ``ppl_ood.cli.experiment`` for ``reproduce``);
 this module only builds the parser, imports the ``--plugin`` modules (any command, any position) and
-turns expected errors into a one-line message and exit status 2. Heavy imports (torch, pyro,
+turns expected errors into a one-line message and exit status 2. The parser (:class:`Parser`, also
+every sub-command's) refuses a single-valued option given twice and prints its own errors (a
+missing option, a bad value) as one line too. Heavy imports (torch, pyro,
 pybullet) happen inside the handlers, so ``ppl-ood --help`` stays fast.
 """
 
@@ -25,6 +27,52 @@ from ppl_ood.registry import PluginError, load_plugins
 
 class UserError(Exception):
     """An error in what the user asked for; printed without a traceback."""
+
+
+class _Once:
+    """An argparse action given at most once on a command line (mixed into the store actions).
+
+    ``--env a --env b`` is refused (``argument --env: given more than once``) instead of keeping
+    ``b`` silently; the options meant to repeat (``action="append"``: ``--plugin``, ``--option``,
+    ``--encoder-option``, ``--scenarios-dir``, ``drive --env``, ...) are untouched.
+    """
+
+    def __call__(self, parser, namespace, values, option_string=None):  # noqa: D102
+        if option_string is not None:
+            given = parser.__dict__.setdefault("_given", set())
+            if id(self) in given:
+                takes = " (with all its values after it)" if self.nargs in ("+", "*") else ""
+                raise argparse.ArgumentError(
+                    self, f"given more than once; give it once{takes}"
+                )
+            given.add(id(self))
+        super().__call__(parser, namespace, values, option_string)
+
+
+class Parser(argparse.ArgumentParser):
+    """The parser of ``ppl-ood`` and of every sub-command: a single-valued option is given once.
+
+    Every action that stores one value (``store``, ``store_const``, ``store_true``,
+    ``store_false``) refuses to be given a second time; sub-parsers are of this class too
+    (argparse makes them of the parent's class), so the rule holds for every sub-command,
+    whichever module registers it.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:  # noqa: D107
+        super().__init__(*args, **kwargs)
+        for name, base in ((None, argparse._StoreAction), ("store", argparse._StoreAction),
+                           ("store_const", argparse._StoreConstAction),
+                           ("store_true", argparse._StoreTrueAction),
+                           ("store_false", argparse._StoreFalseAction)):  # fmt: skip
+            self.register("action", name, type(f"Once{base.__name__}", (_Once, base), {}))
+
+    def parse_known_args(self, args=None, namespace=None):  # noqa: D102
+        self._given = set()  # the options seen in this parse
+        return super().parse_known_args(args, namespace)
+
+    def error(self, message: str):
+        """Print one line, ``PROG: error: MESSAGE (see PROG --help)``, and exit with status 2."""
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
 
 def _option_of(path: str, args: argparse.Namespace) -> str | None:
@@ -66,7 +114,7 @@ def _describe(err: BaseException, args: argparse.Namespace) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the parser with every sub-command registered."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="ppl-ood",
         description="Task-aware generative uncertainty for out-of-distribution inputs "
         "(McAllister et al., ICRA 2019).",
@@ -97,7 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         how = "the same command" if args.command == "reproduce" else "with --resume"
         print(f"ppl-ood: interrupted; finished work is kept (rerun {how})", file=sys.stderr)
         return 130
-    except (UserError, ValueError, OSError, OutputLocked) as err:
+    except (UserError, ValueError, OSError, OutputLocked, FloatingPointError) as err:
         print(f"ppl-ood {args.command}: error: {_describe(err, args)}", file=sys.stderr)
         return 2
     return int(result or 0)

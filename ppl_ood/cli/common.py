@@ -93,6 +93,48 @@ def positive(value: int | None, arg: str) -> None:
         check_positive(value, arg)
 
 
+def number_in(low: float, high: float, low_open: bool = True, high_open: bool = False):
+    """An argparse ``type``: a finite float in the interval from ``low`` to ``high``.
+
+    ``low_open`` / ``high_open`` leave that end out, e.g. ``number_in(0, 1)`` is ``(0, 1]``.
+    A value outside (NaN and infinities included) is refused when the command line is parsed,
+    before any work, with ``argument --opt: must be a finite number in (0, 1], got '1e30'``.
+    """
+    import math
+
+    span = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        below = value <= low if low_open else value < low
+        above = value >= high if high_open else value > high
+        if not math.isfinite(value) or below or above:
+            raise argparse.ArgumentTypeError(f"must be a finite number in {span}, got {text!r}")
+        return value
+
+    parse.__name__ = f"number in {span}"
+    return parse
+
+
+def file_out(text: str) -> Path:
+    """An argparse ``type`` for an output that is one file: refuses a name that ends in ``/``.
+
+    ``newdir/`` names a folder (``Path`` would drop the slash and write a file ``newdir``); an
+    existing folder is refused by the command's own output check.
+    """
+    import os
+
+    if text.endswith(("/", os.sep)) or text in ("", ".", ".."):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} names a folder; this output is one file: give a file name (e.g. "
+            f"{text.rstrip('/' + os.sep) or '.'}/predictions.json)"
+        )
+    return Path(text)
+
+
 def add_engine(p: argparse.ArgumentParser, default: str | None = "local") -> None:
     """Add ``--backend local|ray`` and ``--ray-address ADDR`` to ``p``."""
     from ppl_ood.parallel import BACKENDS
@@ -128,8 +170,8 @@ def add_device(p: argparse.ArgumentParser, default: str | None = "cpu") -> None:
         "--device",
         default=default,
         metavar="DEVICE",
-        help=f"where the networks run: cpu, cuda (cuda:K) or auto (cuda if available); "
-        f"default {said}",
+        help=f"where the networks run: cpu, cuda (cuda:K, K a GPU index) or auto (cuda if "
+        f"available); checked before any work; default {said}",
     )
 
 

@@ -172,14 +172,15 @@ def _generate(args: argparse.Namespace) -> int:
     if args.overwrite and args.resume:
         raise ValueError("--overwrite and --resume: pass one (replace, or keep finished work)")
     jobs = [(spec, args.out / spec.scenario / f"{spec.name}.h5") for spec in specs]
-    check_data_out(args.out, [out for _, out in jobs], args.overwrite, args.resume)  # before
+    finals = [out for _, out in jobs]
+    check_data_out(args.out, finals, args.overwrite, args.resume, args.motions)  # before
     check_writable(args.out)  # any folder is made; again below, under the locks
     for _, out in jobs:
         check_writable(out.parent)
     with contextlib.ExitStack() as locks:  # checked and written by one writer
         for _, out in jobs:
             locks.enter_context(output_lock(out, "--out", "ppl-ood generate"))
-        check_data_out(args.out, [out for _, out in jobs], args.overwrite, args.resume)
+        check_data_out(args.out, finals, args.overwrite, args.resume, args.motions)
         print(
             f"generating {args.motions} motions x {len(jobs)} environment(s), seed {args.seed}, "
             f"shard size {args.shard_size}, {args.workers} worker(s) -> {args.out}",

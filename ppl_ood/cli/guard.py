@@ -61,7 +61,7 @@ def _kind_of_folder(folder: Path) -> str | None:
     if meta.is_file():
         try:
             return str(json.loads(meta.read_text()).get("kind", "other"))
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError, AttributeError):  # not a JSON object
             return "other"
     if (folder / "resume" / "meta.json").is_file() or (folder / "train_request.json").is_file():
         return "resume"  # an interrupted training run (killed before or after its first epoch)
@@ -73,6 +73,12 @@ def _kind_of_folder(folder: Path) -> str | None:
 def check_checkpoint_out(out: Path, what: str, overwrite: bool, resume: bool) -> None:
     """Refuse a training ``--out`` that would replace something else.
 
+    ``--resume`` continues an interrupted run or keeps a finished checkpoint of the same
+    request (which request, kind and family is checked by :func:`ppl_ood.workflow.check_resume`
+    before any data is read); ``--overwrite`` starts again in a folder of this kind (a finished
+    checkpoint or an interrupted run). A run's resume state (``DIR/resume``) and a folder inside
+    a checkpoint are never an ``--out`` (:func:`ppl_ood.workflow.refuse_resume_out`).
+
     Args:
         out: The checkpoint folder.
         what: ``vae`` or ``predictor`` (the command).
@@ -80,16 +86,24 @@ def check_checkpoint_out(out: Path, what: str, overwrite: bool, resume: bool) ->
         resume: ``--resume`` was given.
 
     Raises:
-        ValueError: On a file, a folder of another kind (a dataset, another model's checkpoint),
-            or a finished checkpoint of this kind without ``--overwrite`` / ``--resume``.
+        ValueError: On a file, a resume state, a folder inside a checkpoint, a folder of another
+            kind (a dataset, another model's checkpoint), a finished checkpoint or an
+            interrupted run of this kind without ``--overwrite`` / ``--resume``, or both flags.
     """
+    from ppl_ood.workflow import refuse_resume_out
+
+    if overwrite and resume:
+        raise ValueError(
+            "--overwrite and --resume: pass one (train again from the start, or continue the run)"
+        )
     if out.is_file():
         raise ValueError(f"--out: {out} is a file; training writes a checkpoint *folder* there")
+    refuse_resume_out(out)
     if not out.is_dir():
         return
     kind = _kind_of_folder(out)
     want = CHECKPOINT_KINDS[what]
-    if kind is None or (kind == "resume" and resume):
+    if kind is None or (kind == "resume" and (resume or overwrite)):
         return
     if kind == want:
         if overwrite or resume:
@@ -100,8 +114,8 @@ def check_checkpoint_out(out: Path, what: str, overwrite: bool, resume: bool) ->
         )
     if kind == "resume":
         raise ValueError(
-            f"--out: {out} holds an interrupted training run; pass --resume to continue it, or "
-            "choose another --out"
+            f"--out: {out} holds an interrupted training run; pass --resume to continue it, "
+            "--overwrite to start it again, or choose another --out"
         )
     names = {"vae": "a VAE checkpoint", "family": "a predictor checkpoint", "data": "motions data"}
     raise ValueError(
@@ -113,13 +127,16 @@ def check_checkpoint_out(out: Path, what: str, overwrite: bool, resume: bool) ->
 def check_prediction_out(out: Path, overwrite: bool) -> None:
     """Refuse a ``predict --out`` that is not a prediction file, or one without ``--overwrite``."""
     if out.is_dir():
-        raise ValueError(f"--out: {out} is a folder; pass a FILE.json")
+        raise ValueError(
+            f"--out: {out} is a folder; predict writes one file: give a file name (e.g. "
+            f"{out}/predictions.json)"
+        )
     if not out.exists():
         return
     try:
         doc = json.loads(out.read_text())
         ours = isinstance(doc, dict) and {"config", "motions"} <= set(doc)
-    except (OSError, ValueError, UnicodeDecodeError):
+    except (OSError, ValueError, UnicodeDecodeError, RecursionError):
         ours = False
     if not ours:
         raise ValueError(
@@ -152,7 +169,7 @@ def check_run_out(out: Path) -> None:
         try:
             if "experiment" in json.loads(config.read_text()):
                 return
-        except (OSError, ValueError, UnicodeDecodeError):
+        except (OSError, ValueError, UnicodeDecodeError, RecursionError, TypeError):
             pass
     kind = _kind_of_folder(out)
     if kind is None:
@@ -166,7 +183,9 @@ def check_run_out(out: Path) -> None:
     )
 
 
-def check_data_out(out: Path, finals: Iterable[Path], overwrite: bool, resume: bool) -> None:
+def check_data_out(
+    out: Path, finals: Iterable[Path], overwrite: bool, resume: bool, motions: int | None = None
+) -> None:
     """Refuse a ``generate --out`` that would write into something else, or replace data silently.
 
     Args:
@@ -174,10 +193,13 @@ def check_data_out(out: Path, finals: Iterable[Path], overwrite: bool, resume: b
         finals: The final files the call would write (``DIR/S/E.h5``).
         overwrite: ``--overwrite`` was given.
         resume: ``--resume`` was given (finished files are kept, not replaced).
+        motions: ``--motions``: with ``resume``, a finished file of more motions is refused
+            (resuming would shrink it); a larger ``--motions`` extends it.
 
     Raises:
         ValueError: On a file, a checkpoint folder (or a folder inside one), a run folder's root,
-            or an existing final file without ``--overwrite`` / ``--resume``.
+            an existing final file without ``--overwrite`` / ``--resume``, or (``--resume``) a
+            finished file larger than ``motions``.
     """
     if out.is_file():
         raise ValueError(f"--out: {out} is a file; generate writes a data *folder* there")
@@ -192,6 +214,8 @@ def check_data_out(out: Path, finals: Iterable[Path], overwrite: bool, resume: b
             f"--out: {out} is a run folder of `ppl-ood reproduce`; its data lives in {out}/data "
             "and is written by the run: choose another --out (nothing was written)"
         )
+    if resume and motions is not None:
+        _refuse_shrink(list(finals), motions)
     if overwrite or resume:
         return
     existing = [str(f) for f in finals if f.exists()]
@@ -202,3 +226,26 @@ def check_data_out(out: Path, finals: Iterable[Path], overwrite: bool, resume: b
             + "; pass --overwrite to generate it again, --resume to keep finished work, or "
             "choose another --out"
         )
+
+
+def _refuse_shrink(finals: list[Path], motions: int) -> None:
+    """Refuse ``generate --resume --motions N`` where a finished file holds more than N motions.
+
+    (A file that is not a readable motions file is left to generation, which replaces it.)
+    """
+    from ppl_ood.data.storage import DataFileError, num_motions
+
+    for final in finals:
+        if not final.is_file():
+            continue
+        try:
+            n = num_motions(final)
+        except (DataFileError, OSError):
+            continue
+        if n > motions:
+            raise ValueError(
+                f"--motions: {final} is a finished file of {n} motions; --resume with --motions "
+                f"{motions} would shrink it to {motions}: pass --motions {n} (or more, to extend "
+                f"it) to keep it, --overwrite to generate {motions} motions again, or choose "
+                "another --out (nothing was written)"
+            )

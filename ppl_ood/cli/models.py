@@ -33,10 +33,15 @@ from ppl_ood.cli.common import (
     add_precision,
     check_device,
     engine_of,
+    file_out,
+    number_in,
     positive,
 )
 from ppl_ood.cli.guard import check_checkpoint_out, check_prediction_out, refuse_overlap
 from ppl_ood.data.checks import check_seed
+
+#: The largest ``--lr``: Adam steps of more than 1 per unit gradient only diverge.
+MAX_LR = 1.0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -90,7 +95,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=64, help="motions per pass (default 64)")
     p.add_argument("--mcmc-warmup", type=int, default=None, help="mcmc: warm-up steps (100)")
     p.add_argument("--mcmc-chains", type=int, default=None, help="mcmc: chains per image (2)")
-    p.add_argument("--out", type=Path, required=True, help="output FILE.json")
+    p.add_argument(
+        "--out", type=file_out, required=True,
+        help="output FILE.json (a file name: a folder, or a name ending in /, is refused)",
+    )  # fmt: skip
     p.add_argument("--overwrite", action="store_true", help="replace an earlier --out FILE.json")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_precision(p)
@@ -106,17 +114,29 @@ def _common_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--batch-size", type=int, default=64, help="minibatch size (default 64)")
-    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p.add_argument(
+        "--lr", type=number_in(0, MAX_LR), default=1e-3,
+        help=f"Adam learning rate, a finite number in (0, {MAX_LR:g}] (default 1e-3)",
+    )  # fmt: skip
     p.add_argument("--patience", type=int, default=5, help="early-stopping patience (5)")
-    p.add_argument("--val-fraction", type=float, default=0.1, help="validation share (0.1)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run in DIR")
+    p.add_argument(
+        "--val-fraction", type=number_in(0, 1, high_open=True), default=0.1,
+        help="validation share, in (0, 1) (default 0.1)",
+    )  # fmt: skip
+    p.add_argument(
+        "--resume", action="store_true",
+        help="continue the run in DIR: only one of this kind, family and request (as its "
+        "train_request.json says); never a finished checkpoint of other settings",
+    )  # fmt: skip
     p.add_argument(
         "--force-resume", action="store_true",
         help="with --resume: continue even a run started with other settings or data",
     )  # fmt: skip
     p.add_argument(
-        "--overwrite", action="store_true", help="replace a finished checkpoint of this kind in DIR"
-    )
+        "--overwrite", action="store_true",
+        help="start again in DIR: replace a finished checkpoint of this kind, or drop an "
+        "interrupted run (not with --resume)",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_precision(p)
     add_device(p)
@@ -177,6 +197,8 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
     model = build_model(name, args.seed, options)  # an unknown name or option fails here
     _check_files(args.data)
     refuse_overlap(args.out, "--out", [("--data", d) for d in args.data])
+    what = "vae" if name == "vae" else "predictor"
+    check_checkpoint_out(args.out, what, args.overwrite, args.resume)  # before the lock is made
     torch.set_num_threads(1)
     cfg = TrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, patience=args.patience,
@@ -187,8 +209,7 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
            args.val_fraction, args.resume, args.workers, args.force_resume,
            getattr(args, "plugin", []))  # fmt: skip
     with output_lock(args.out, "--out", "ppl-ood train"):  # checked and written by one writer
-        check_checkpoint_out(args.out, "vae" if name == "vae" else "predictor", args.overwrite,
-                             args.resume)  # fmt: skip
+        check_checkpoint_out(args.out, what, args.overwrite, args.resume)  # again, now locked
         if backend == "ray":  # the whole training as one task of the cluster
             gpus = ray_gpus(args.device, address)
             rec = run_tasks(train_job, [job], desc="train", progress=False, backend="ray",

@@ -167,3 +167,49 @@ def shard_identity(shard_id: int, seed: int, spawn_key, spec, motions: int) -> d
         "code_sha256": code_sha256(),
         "schema_version": SCHEMA_VERSION,
     }
+
+
+def _stream_key(attrs: dict) -> list[int] | None:
+    """A file's spawn key as a list of ints (stored as JSON text), or None if it has none."""
+    import json
+
+    key = attrs.get("spawn_key")
+    if isinstance(key, str):
+        try:
+            key = json.loads(key)
+        except ValueError:
+            return None
+    try:
+        return [int(k) for k in np.asarray(key).reshape(-1)]
+    except (TypeError, ValueError):
+        return None
+
+
+def shares_motions(a: dict, b: dict) -> bool:
+    """Whether two motions files (their root attributes) hold some of the same motions.
+
+    Shard ``i`` of an environment draws from ``SeedSequence(seed, spawn_key=(env_key, i))``
+    whatever the number of motions or the shard size, so two files of one scenario,
+    environment and seed share motions: two whole files (spawn key ``[env_key]``) always share
+    the start of shard 0 (120 and 240 motions: the first 120 are the same), a whole file and a
+    shard file (spawn key ``[env_key, i]``) share shard ``i`` when the whole file has it, and two
+    shard files share motions when they are the same shard. Files without this provenance
+    (not written by ``ppl-ood generate``) are not compared.
+
+    Args:
+        a: :func:`~ppl_ood.data.storage.read_attrs` of one file.
+        b: The same of the other.
+    """
+    names = ("scenario", "env_name", "seed")
+    if any(a.get(k) is None or a.get(k) != b.get(k) for k in names):
+        return False
+    ka, kb = _stream_key(a), _stream_key(b)
+    if not ka or not kb:
+        return False
+    (short, whole), (long, _) = sorted([(ka, a), (kb, b)], key=lambda p: len(p[0]))
+    if long[: len(short)] != short:
+        return False
+    if len(long) == len(short):
+        return True
+    shards = whole.get("n_shards")  # a whole file and one shard: is that shard in the file?
+    return not isinstance(shards, int) or long[len(short)] < shards
