@@ -167,6 +167,10 @@ def _sampler_options(name: str, fn: Any, options: dict, extra: tuple[str, ...] =
     return dict(options)
 
 
+class BadCacheWarning(UserWarning):
+    """A cache file of an encoder that is not sound and is recomputed (the message names it)."""
+
+
 @register_encoder("smc")
 class SMCEncoder(EncoderPosterior):
     r"""Tempered SMC on :math:`p(z)\,p_\theta(x^* \mid z)` (:mod:`ppl_ood.inference.smc`).
@@ -174,8 +178,12 @@ class SMCEncoder(EncoderPosterior):
     Options are those of :func:`~ppl_ood.inference.smc.smc_encoder_posterior` except
     ``num_samples`` (the predictive's S), plus ``cache_dir``: a folder where the draws of each
     (VAE, images, S, seed, options) are kept as safetensors, so that every family evaluated on
-    the same images reuses one SMC run (the experiments set it). A cached file whose tensors do
-    not fit is recomputed and replaced.
+    the same images reuses one SMC run (the experiments set it). A cached file is sealed (its
+    safetensors metadata holds :func:`ppl_ood.config.arrays_sha256` of its tensors) and read only
+    when the seal matches and every tensor has the shape, dtype and finite values a fresh run
+    gives (z (S, B, D), each of :data:`~ppl_ood.inference.smc.DIAGNOSTICS` (B,)); any other file
+    (unreadable, unsealed, edited, NaN or wrong-size z) is recomputed and replaced, with a
+    :class:`BadCacheWarning` naming it.
     """
 
     record_option = "out_dir"
@@ -210,14 +218,65 @@ class SMCEncoder(EncoderPosterior):
         dig.update(json.dumps([num_samples, seed, opts], sort_keys=True).encode())
         return dig.hexdigest()[:32]
 
+    def _read_cache(self, path: Any, vae: Any, images: Tensor, num_samples: int):
+        """The cached draws of ``path`` if sound, else None (a warning says why, but if absent)."""
+        import warnings
+
+        import torch
+        from safetensors import SafetensorError, safe_open
+
+        from ppl_ood.config import SEAL, arrays_sha256
+        from ppl_ood.inference.smc import DIAGNOSTICS
+
+        if not path.is_file():
+            return None
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                seal = (f.metadata() or {}).get(SEAL)
+                t = {k: f.get_tensor(k) for k in f.keys()}
+        except (SafetensorError, OSError, ValueError, RuntimeError) as err:
+            problem = f"not a readable safetensors file ({type(err).__name__})"
+        else:
+            b, d = images.shape[0], getattr(vae, "latent_dim", None)
+            want = {"z": (num_samples, b, d)} | {k: (b,) for k in DIAGNOSTICS}
+            problem = None
+            if seal is None:
+                problem = f"has no {SEAL} (written before the cache was sealed)"
+            elif seal != arrays_sha256({}, {k: v.numpy() for k, v in t.items()}):
+                problem = f"does not match its {SEAL} (edited by hand or corrupted)"
+            elif set(t) != set(want):
+                problem = f"holds tensors {sorted(t)}, not {sorted(want)}"
+            else:
+                for k, shape in want.items():
+                    v, got = t[k], tuple(t[k].shape)
+                    fits = len(got) == len(shape)
+                    if not fits or any(n not in (None, g) for g, n in zip(got, shape)):
+                        problem = f"{k} has shape {got}, not {shape}"
+                    elif v.is_floating_point() and not bool(torch.isfinite(v).all()):
+                        problem = f"{k} holds values that are not finite"
+                    elif k == "z" and not v.is_floating_point():
+                        problem = f"z has dtype {v.dtype}, not floating point"
+                    if problem:
+                        break
+        if problem is not None:
+            warnings.warn(
+                f"{path}: {problem}; recomputing the SMC draws and replacing the file",
+                BadCacheWarning,
+                stacklevel=3,
+            )
+            return None
+        dev = images.device
+        z = t.pop("z")
+        return EncoderDraws(z=z.to(dev), diagnostics={k: v.to(dev) for k, v in t.items()})
+
     def draw(self, vae, images, num_samples, seed):
         """SMC draws, (S, B, D), with log p(x*), temperatures, ESS and acceptance per image."""
         from pathlib import Path
 
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file, save
+        from safetensors.torch import save
 
         from ppl_ood.atomic import write_bytes_atomic
+        from ppl_ood.config import SEAL, arrays_sha256
         from ppl_ood.inference.smc import smc_encoder_posterior
 
         opts = dict(self._options)
@@ -225,25 +284,19 @@ class SMCEncoder(EncoderPosterior):
         path = None
         if cache is not None and seed is not None:
             path = Path(cache) / f"smc-{self._key(vae, images, num_samples, seed)}.safetensors"
-            if path.is_file():
-                try:
-                    t = load_file(str(path))
-                    z = t.pop("z")
-                    if tuple(z.shape[:2]) == (num_samples, images.shape[0]):
-                        dev = images.device
-                        return EncoderDraws(
-                            z=z.to(dev), diagnostics={k: v.to(dev) for k, v in t.items()}
-                        )
-                except (SafetensorError, KeyError, OSError, ValueError):
-                    pass  # unreadable or not ours: recompute and replace it
+            cached = self._read_cache(path, vae, images, num_samples)
+            if cached is not None:
+                return cached
         opts.setdefault("seed", seed)
         res = smc_encoder_posterior(vae, images, num_samples=num_samples, **opts)
         z = res.samples.transpose(0, 1).contiguous()  # (B, S, D) -> (S, B, D)
         diagnostics = res.diagnostics()
         if path is not None:
             tensors = {"z": z.cpu(), **{k: v.detach().cpu() for k, v in diagnostics.items()}}
+            tensors = {k: v.contiguous() for k, v in tensors.items()}
+            seal = arrays_sha256({}, {k: v.numpy() for k, v in tensors.items()})
             path.parent.mkdir(parents=True, exist_ok=True)
-            write_bytes_atomic(path, save(tensors))
+            write_bytes_atomic(path, save(tensors, metadata={SEAL: seal}))
         return EncoderDraws(z=z, diagnostics=diagnostics, record=res)
 
 
@@ -271,6 +324,7 @@ def repeat_z(loc: Tensor, num_samples: int) -> Tensor:
 
 __all__ = [
     "AmortizedEncoder",
+    "BadCacheWarning",
     "EncoderDraws",
     "EncoderPosterior",
     "MCMCEncoder",

@@ -36,7 +36,6 @@ R-hat with the runs as chains.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 import warnings
@@ -55,6 +54,7 @@ from ppl_ood.inference.mcmc import import_arviz, resolve_likelihood
 from ppl_ood.inference.precision import autocast
 
 __all__ = [
+    "DIAGNOSTICS",
     "Reference",
     "SMCResult",
     "smc_encoder_posterior",
@@ -77,6 +77,10 @@ class Reference(str, Enum):
 
     PRIOR = "prior"
     r"""The prior :math:`\mathcal N(0, I)` (the classical annealing path; many more steps)."""
+
+
+#: The per-image (B,) diagnostics of an SMC run, as :meth:`SMCResult.diagnostics` names them.
+DIAGNOSTICS = ("log_evidence", "num_temperatures", "ess_min", "accept_rate", "unique")
 
 
 @dataclass
@@ -114,14 +118,8 @@ class SMCResult:
         return self.seconds / max(1, self.samples.shape[0])
 
     def diagnostics(self) -> dict[str, Tensor]:
-        """Per-image (B,) arrays worth storing beside predictions."""
-        return {
-            "log_evidence": self.log_evidence,
-            "num_temperatures": self.num_temperatures,
-            "ess_min": self.ess_min,
-            "accept_rate": self.accept_rate,
-            "unique": self.unique,
-        }
+        """Per-image (B,) arrays worth storing beside predictions (:data:`DIAGNOSTICS`)."""
+        return {name: getattr(self, name) for name in DIAGNOSTICS}
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able summary: totals and per-image lists (no samples)."""
@@ -135,10 +133,12 @@ class SMCResult:
         }
 
     def save(self, out_dir: str | Path) -> Path:
-        """Write ``smc.json`` (this record) into ``out_dir``."""
+        """Write ``smc.json`` (this record; strict JSON, atomically) into ``out_dir``."""
+        from ppl_ood.atomic import write_json_atomic
+
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "smc.json").write_text(json.dumps(self.to_dict(), indent=2))
+        write_json_atomic(out / "smc.json", self.to_dict(), indent=2, sort_keys=False)
         return out
 
 

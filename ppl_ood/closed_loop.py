@@ -51,7 +51,8 @@ class DriveSummary:
         crashes: Control steps that collided.
         interventions: Times the rule fired (the car stopped and asked for help).
         distance_m: Metres driven.
-        crashes_per_100m, interventions_per_100m: The counts per 100 m driven.
+        crashes_per_100m, interventions_per_100m: The counts per 100 m driven (NaN when the
+            car drove no metre; ``null`` in ``summary.json``, which is strict JSON).
         beta, threshold_s, candidates, samples, seed: The settings.
         seconds: Wall time.
     """

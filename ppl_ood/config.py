@@ -63,3 +63,51 @@ def sha256_file(path: str | Path, block: int = 1 << 20) -> str:
         while chunk := fh.read(block):
             digest.update(chunk)
     return digest.hexdigest()
+
+
+# ----------------------------------------------------------------------------- seals
+#: The field (JSON) or attribute (HDF5) that seals a file this project reads back.
+SEAL = "content_sha256"
+
+
+def canonical_json(obj: object) -> bytes:
+    """``obj`` as canonical JSON bytes (sorted keys, no spaces): what seals hash.
+
+    numpy scalars and arrays are written as their ``tolist()``; anything else JSON does not know
+    as its ``str``.
+    """
+    import json
+
+    def default(value: object) -> object:
+        return value.tolist() if hasattr(value, "tolist") else str(value)
+
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=default).encode()
+
+
+def json_sha256(obj: object) -> str:
+    """The SHA-256 of ``obj``'s canonical JSON (:func:`canonical_json`)."""
+    return hashlib.sha256(canonical_json(obj)).hexdigest()
+
+
+def arrays_sha256(meta: object, arrays: dict) -> str:
+    """The seal of a file of named arrays: SHA-256 of ``meta`` and every array.
+
+    The one content hash of the files a run reads back (prediction and NLL results, drive
+    results, SMC caches): the canonical JSON of ``meta`` (the file's other attributes), then per
+    array, in sorted name order, its name, dtype and shape and its bytes (C order), so that an
+    edited value, a truncated, reshaped or retyped dataset, or an added or dropped one all change
+    it. (Motions files keep their own seal, :func:`ppl_ood.data.storage.content_sha256`, over
+    the data contract's datasets: files already written carry it.)
+
+    Args:
+        meta: JSON-able attributes (the seal itself left out).
+        arrays: name -> array-like (numpy arrays; torch tensors as ``.numpy()``).
+    """
+    import numpy as np
+
+    h = hashlib.sha256(canonical_json(meta))
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(canonical_json([name, a.dtype.str, list(a.shape)]))
+        h.update(a.tobytes())
+    return h.hexdigest()

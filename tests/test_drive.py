@@ -24,11 +24,13 @@ def models(make_motions, tmp_path_factory):
 
 
 def _drive(models, out, *extra):
+    """`ppl-ood drive` of the test's models; `extra` (option, value pairs) replace defaults."""
+    sizes = {"--steps": "6", "--candidates": "3", "--samples": "4", "--every": "2"}
+    sizes.update(zip(extra[::2], extra[1::2]))  # a single-valued option is given once
     return main([
         "drive", "--scenario", "textures", "--env", "train_a", "--env", "test",
         "--vae", str(models / "vae"), "--predictor", str(models / "bootstrap"),
-        "--steps", "6", "--candidates", "3", "--samples", "4", "--every", "2",
-        "--out", str(out), "--no-progress", *extra,
+        *[x for kv in sizes.items() for x in kv], "--out", str(out), "--no-progress",
     ])  # fmt: skip
 
 

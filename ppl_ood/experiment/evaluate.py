@@ -82,15 +82,52 @@ def _scores(row: str, r: dict) -> dict:
     return out
 
 
-def _load_all(run: Run, seed: int, eval_set: str) -> dict[str, dict]:
-    from ppl_ood.experiment.tasks import read_result
+def read_prediction(run: Run, seed: int, path) -> dict:
+    """A prediction file of seed ``seed`` (sound: :func:`~ppl_ood.experiment.tasks.read_result`).
 
+    Raises:
+        ValueError: When the file was made for another seed than the folder it lies in says.
+    """
+    from ppl_ood.experiment.tasks import read_result, stored_request
+
+    r = read_result(path)
+    made = (stored_request(path) or {}).get("seed")
+    if made != seed:
+        raise ValueError(
+            f"{path}: holds predictions of seed {made}, but lies in the folder of seed {seed}; "
+            "remove it and rerun `ppl-ood reproduce` with the same settings to predict it again"
+        )
+    return r
+
+
+def _load_all(run: Run, seed: int, eval_set: str) -> dict[str, dict]:
     rows = {}
     for row in [*(r.key for r in run.rows()), NLL_ROW]:
         path = run.prediction(seed, eval_set, row)
         if path.is_file():
-            rows[row] = read_result(path)
+            rows[row] = read_prediction(run, seed, path)
     return rows
+
+
+def check_seeds(run: Run, seeds: list[int], loaded: dict[int, int]) -> None:
+    """Refuse seeds that ``config.json`` lists as finished but no prediction file backs.
+
+    Args:
+        run: The run.
+        seeds: The seeds ``config.json`` claims.
+        loaded: seed -> the number of its prediction files there.
+
+    Raises:
+        ValueError: Naming ``config.json``, the seed and the fix.
+    """
+    empty = [s for s in seeds if not loaded.get(s)]
+    if empty:
+        raise ValueError(
+            f"{run.config_file}: lists seed(s) {empty} as finished, but "
+            f"{run.root}/seed_{empty[0]}/predictions holds none of their prediction files; "
+            "rerun `ppl-ood reproduce` with the same settings (without --report-only) to "
+            "predict them"
+        )
 
 
 def _det_nll_betas(run: Run, seed: int) -> np.ndarray | None:
@@ -267,9 +304,18 @@ def evaluate_run(run: Run) -> dict:
     Each set also gets ``by_cause``: the same curves and tables on the crashes caused by the
     environment's unfamiliar objects (unseen in training: :func:`unfamiliar_objects`) and on
     the other crashes, when the data has crash attribution and the environment has such objects.
+
+    The seeds are those ``config.json`` lists as finished, checked against the files read: a
+    listed seed without any prediction file, or a file made for another seed, is refused
+    (:func:`check_seeds`, :func:`read_prediction`), so the report never claims a seed it did
+    not read.
     """
     c = run.cfg
     seeds = run.all_seeds()
+    keys = [*(r.key for r in [*run.rows(), *run.subset_rows()]), NLL_ROW]
+    there = {s: sum(run.prediction(s, e, k).is_file() for e in c.eval_sets for k in keys)
+             for s in seeds}  # fmt: skip
+    check_seeds(run, seeds, there)
     rules, names = row_rules(run), run.row_map()
     betas = {s: _det_nll_betas(run, s) for s in seeds}
     sets: dict[str, dict] = {}
@@ -333,10 +379,8 @@ def _restrict(r: dict, keep: np.ndarray) -> dict:
 
 def _load_subset_rows(run: Run, seed: int, eval_set: str) -> dict[str, dict]:
     """The stored predictions of the subset rows (encoders on the first motions only)."""
-    from ppl_ood.experiment.tasks import read_result
-
     paths = {r.key: run.prediction(seed, eval_set, r) for r in run.subset_rows()}
-    return {k: read_result(p) for k, p in paths.items() if p.is_file()}
+    return {k: read_prediction(run, seed, p) for k, p in paths.items() if p.is_file()}
 
 
 def _subset_tables(run, seeds, loaded, subset, betas, rules, names, unfamiliar) -> list[dict]:

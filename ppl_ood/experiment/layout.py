@@ -9,6 +9,12 @@ so that no module parses row names. :class:`RunLayout` knows the paths::
     OUT/seed_<s>/checkpoints/<model>/            vae, <family>, <family>-recon
     OUT/seed_<s>/predictions/<set>/<row>.h5      <row> = Row.key, nll
     OUT/drives/<env>.h5
+
+``config.json`` is sealed (a ``content_sha256`` field over the canonical JSON of the rest,
+:func:`ppl_ood.atomic.read_sealed_json`): :meth:`RunLayout.read_config` refuses one edited by
+hand (:class:`RunConfigError`, naming the file and the fix). One written before the seal existed
+is still read (its settings are compared with the experiment's by ``Run.write_config`` and its
+``seeds`` against the prediction files by the report), and is sealed when next written.
 """
 
 from __future__ import annotations
@@ -17,7 +23,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from ppl_ood.atomic import write_json_atomic
+from ppl_ood.atomic import read_sealed_json, write_json_atomic
+from ppl_ood.config import SEAL
 
 #: The file stem of the NLL-of-x* predictions (the NLL baseline's input).
 NLL_ROW = "nll"
@@ -33,6 +40,10 @@ DISPLAY = {
     "concrete_dropout": "Concrete dropout",
     "bbb": "BBB",
 }
+
+
+class RunConfigError(ValueError):
+    """A run folder's ``config.json`` that cannot be trusted (edited by hand, corrupted)."""
 
 
 @dataclass(frozen=True, order=True)
@@ -152,6 +163,45 @@ class RunLayout:
         path = self.root / "timings.json"
         return json.loads(path.read_text()) if path.is_file() else {}
 
+    @property
+    def config_file(self) -> Path:
+        """``config.json``: the resolved config, the finished seeds, versions and machine."""
+        return self.root / "config.json"
+
+    def read_config(self) -> dict:
+        """``config.json``, checked against its seal (one without a seal: see the module doc).
+
+        Raises:
+            RunConfigError: For a file that is not JSON, not a run's config, or whose seal
+                does not match (edited by hand or corrupted); the message names the fix.
+        """
+        path = self.config_file
+        obj, problem = read_sealed_json(path)
+        if obj is None and problem is not None and problem.startswith(f"has no {SEAL}"):
+            try:  # written before the seal existed: read it (module docstring)
+                obj = json.loads(path.read_text(encoding="utf-8"))
+                problem = None
+            except (OSError, UnicodeDecodeError, RecursionError, ValueError):
+                obj = None
+        seeds = None if obj is None else obj.get("seeds")
+        if obj is not None and not (
+            isinstance(obj.get("experiment"), dict)
+            and isinstance(seeds, list)
+            and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+        ):
+            problem = "is not the config of a run (no experiment table or no list of seeds)"
+        if problem is not None:
+            raise RunConfigError(
+                f"{path}: {problem}; config.json is written by the run alone: remove it and "
+                "rerun `ppl-ood reproduce` with the same settings (finished stages are kept, "
+                "each checked by its own seal, and the seeds are recorded again)"
+            )
+        return obj
+
+    def write_config_file(self, conf: dict) -> None:
+        """Write ``config.json`` sealed (:meth:`read_config` checks it)."""
+        write_json_atomic(self.config_file, conf, seal=True)
+
     def all_seeds(self) -> list[int]:
-        """The seeds whose predictions are all finished (from ``config.json``)."""
-        return json.loads((self.root / "config.json").read_text())["seeds"]
+        """The seeds whose predictions are all finished (from the checked ``config.json``)."""
+        return list(self.read_config()["seeds"])

@@ -284,4 +284,5 @@ def write_report(run: Run) -> dict:
         run.root / "table.md",
         _markdown(run, sets, report["wall_seconds"]) + _training_lines(training),
     )
+    # metrics.json holds the same, its non-finite floats as strict JSON has them (json_safe)
     return json.loads(json.dumps(report))

@@ -7,13 +7,11 @@ records its wall time in ``timings.json``.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ppl_ood.atomic import write_json_atomic
 from ppl_ood.data.storage import num_motions
 from ppl_ood.experiment.config import RUN_IGNORED, TRAIN_SET, ExperimentConfig
 from ppl_ood.experiment.layout import NLL_ROW, Row, RunLayout
@@ -44,12 +42,11 @@ class Run(RunLayout):
         from ppl_ood.checkpoint import package_versions
         from ppl_ood.inference.precision import machine_record
 
-        path = self.root / "config.json"
         mine = {
             k: v for k, v in self.cfg.to_dict().items() if k not in RUN_IGNORED
         }
-        if path.is_file():
-            old = json.loads(path.read_text())
+        if self.config_file.is_file():
+            old = self.read_config()  # refuses one edited by hand
             theirs = old.get("experiment", {})
             diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             if set(diff) - set(EXTENSIBLE):
@@ -62,8 +59,7 @@ class Run(RunLayout):
             done = [] if diff else old.get("seeds", [])
         else:
             done = []
-        write_json_atomic(
-            path,
+        self.write_config_file(
             {
                 "experiment": mine,
                 "seeds": done,
@@ -94,10 +90,9 @@ class Run(RunLayout):
 
     def mark_done(self, seed: int) -> None:
         """Record in ``config.json`` that every prediction of ``seed`` is finished."""
-        path = self.root / "config.json"
-        conf = json.loads(path.read_text())
+        conf = self.read_config()
         conf["seeds"] = sorted(set(conf.get("seeds", [])) | {seed})
-        write_json_atomic(path, conf)
+        self.write_config_file(conf)
 
     def _run(self, stage: str, tasks: list[tuple[str, dict]]) -> list[dict]:
         import torch
@@ -357,8 +352,11 @@ class Run(RunLayout):
         for env in c.drive_envs:
             path = self.drive_file(env)
             from ppl_ood.checkpoint import checkpoint_sha256
-            from ppl_ood.experiment.tasks import stored_request
+            from ppl_ood.config import json_sha256
+            from ppl_ood.experiment.tasks import result_done
+            from ppl_ood.sim.scenarios import get_env
 
+            spec = get_env(c.scenario, env, list(c.scenarios_dirs) or None)
             request = {
                 "env": env,
                 "steps": c.drive_steps,
@@ -366,10 +364,12 @@ class Run(RunLayout):
                 "family": self.drive_row(),
                 "samples": c.samples,
                 "ttc": c.ttc,
+                # the drive depends on the models' and the environment's content, not their paths
                 "family_sha256": checkpoint_sha256(self.checkpoint(0, self.drive_row())),
                 "vae_sha256": checkpoint_sha256(self.checkpoint(0, "vae")),
+                "env_sha256": json_sha256(spec.config),
             }
-            if path.is_file() and stored_request(path) == json.loads(json.dumps(request)):
+            if result_done(path, request):  # sound (sealed) and of this request
                 continue
             _drive_and_predict(self, env, request, path)
         self.record_time("drives", time.perf_counter() - t0)

@@ -9,12 +9,25 @@ Prediction files (HDF5, never pickle) hold per evaluated motion: ``index`` (N,) 
 files, ``ttc_mean``/``ttc_std`` (N,) seconds, ``mean_probs`` (N, 16), ``collided`` (N, 16), and for
 the MCMC encoder ``r_hat``/``ess``/``divergences`` (N,); NLL files hold ``index`` and ``nll`` (N,)
 nats per image. The spec is stored as the JSON attribute ``request``.
+
+Every result file is sealed: the root attribute ``content_sha256`` is
+:func:`ppl_ood.config.arrays_sha256` of the ``request`` and ``seconds`` attributes and of every
+dataset (name, dtype, shape and bytes), computed from what the file holds once written. A file
+is *sound* (:func:`result_problem` says None) when its seal matches, every member is a plain
+dataset stored in the file (no links, no external storage) and, where it has ``index``, every
+dataset has one row per motion of ``index``. The resumable stages treat a file that is not sound
+as not done: they say so (a :class:`StaleResultWarning` naming the file) and recompute it;
+:func:`read_result`, which the report reads through, refuses it (:class:`ResultFileError`).
+Files written before the seal existed have none, so they count as not sound: a rerun recomputes
+them (the honest choice: nothing tells an old file from one edited by hand) and a
+``--report-only`` on such a run folder refuses until a plain rerun has redone them.
 """
 
 from __future__ import annotations
 
 import json
 import time
+import warnings
 from pathlib import Path
 
 import h5py
@@ -22,22 +35,93 @@ import numpy as np
 
 from ppl_ood.atomic import atomic_path
 from ppl_ood.checkpoint import checkpoint_sha256
+from ppl_ood.config import SEAL, arrays_sha256
 from ppl_ood.workflow import train_key
+
+
+class ResultFileError(ValueError):
+    """A result file that is not sound (:func:`result_problem`): edited, truncated, unsealed."""
+
+
+class StaleResultWarning(UserWarning):
+    """A result file that was not sound and is being recomputed (the message names it)."""
+
+
+def _seal_of(f: h5py.File) -> tuple[dict, dict[str, np.ndarray]]:
+    """The attributes and arrays a result file's seal covers (read from the open file)."""
+    request = f.attrs["request"]
+    meta = {
+        "request": request.decode() if isinstance(request, bytes) else str(request),
+        "seconds": float(f.attrs["seconds"]),
+    }
+    return meta, {k: np.asarray(f[k][()]) for k in f.keys()}
 
 
 def write_result(
     path: Path, arrays: dict[str, np.ndarray], request: dict, seconds: float
 ) -> None:
-    """Write a result file (HDF5: ``arrays``, and ``request``/``seconds`` attributes) atomically."""
+    """Write a result file atomically: ``arrays``, the ``request``/``seconds`` attributes, sealed.
+
+    The seal (module docstring) is computed from the datasets as the file stores them.
+    """
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         for k, v in arrays.items():
             f.create_dataset(k, data=v)
         f.attrs["request"] = json.dumps(request, sort_keys=True)
         f.attrs["seconds"] = float(seconds)
+        f.attrs[SEAL] = arrays_sha256(*_seal_of(f))
+
+
+def _load(path: str | Path) -> tuple[dict[str, np.ndarray] | None, float, str | None]:
+    """``(arrays, seconds, problem)`` of a result file; ``problem`` None when it is sound."""
+    try:
+        with h5py.File(path, "r") as f:
+            for k in f.keys():
+                link = f.get(k, getlink=True)
+                if not isinstance(link, h5py.HardLink):
+                    return None, 0.0, f"member {k!r} is a link ({type(link).__name__})"
+                obj = f[k]
+                if not isinstance(obj, h5py.Dataset) or obj.external:
+                    return None, 0.0, f"member {k!r} is not a dataset stored in the file"
+            seal = f.attrs.get(SEAL)
+            if seal is None:
+                return None, 0.0, f"has no {SEAL} (written before results were sealed)"
+            meta, arrays = _seal_of(f)
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as err:
+        return None, 0.0, f"not a readable result file ({type(err).__name__}: {err})"
+    seal = seal.decode() if isinstance(seal, bytes) else str(seal)
+    if arrays_sha256(meta, arrays) != seal:
+        return None, 0.0, f"does not match its {SEAL} (edited by hand or corrupted)"
+    if "index" in arrays:
+        n = len(arrays["index"])
+        short = sorted(k for k, v in arrays.items() if v.ndim == 0 or v.shape[0] != n)
+        if short:
+            return None, 0.0, f"datasets {short} do not hold one row per motion of index ({n})"
+    return arrays, meta["seconds"], None
+
+
+def result_problem(path: str | Path) -> str | None:
+    """What is wrong with a result file (a phrase), or None when it is sound."""
+    return _load(path)[2]
+
+
+def result_done(path: str | Path, request: dict) -> bool:
+    """Whether ``path`` holds a sound result of ``request`` (a resumable stage skips it).
+
+    A file that is there but not sound is not done: a :class:`StaleResultWarning` names it and
+    says it is recomputed.
+    """
+    if not Path(path).is_file():
+        return False
+    problem = result_problem(path)
+    if problem is not None:
+        warnings.warn(f"{path}: {problem}; recomputing it", StaleResultWarning, stacklevel=2)
+        return False
+    return stored_request(path) == json.loads(json.dumps(request, sort_keys=True))
 
 
 def stored_request(path: str | Path) -> dict | None:
-    """The ``request`` a result file was made for (None if missing or unreadable)."""
+    """The ``request`` a result file was made for (None if missing or unreadable; not checked)."""
     try:
         with h5py.File(path, "r") as f:
             return json.loads(f.attrs["request"])
@@ -46,11 +130,18 @@ def stored_request(path: str | Path) -> dict | None:
 
 
 def read_result(path: str | Path) -> dict[str, np.ndarray]:
-    """All datasets of a prediction or NLL file, plus ``seconds``."""
-    with h5py.File(path, "r") as f:
-        out = {k: f[k][()] for k in f.keys()}
-        out["seconds"] = float(f.attrs["seconds"])
-    return out
+    """All datasets of a sound prediction, NLL or drive file, plus ``seconds``.
+
+    Raises:
+        ResultFileError: For a file that is not sound (:func:`result_problem`), naming it.
+    """
+    arrays, seconds, problem = _load(path)
+    if problem is not None:
+        raise ResultFileError(
+            f"{path}: {problem}; the report reads only sound results: rerun `ppl-ood "
+            "reproduce` with the same settings (without --report-only) and it recomputes it"
+        )
+    return arrays | {"seconds": seconds}
 
 
 #: Spec keys that name files: requests hold their SHA-256 instead, so that a moved run folder
@@ -77,7 +168,7 @@ def _request(spec: dict) -> dict:
 
 
 def _done(spec: dict) -> bool:
-    return Path(spec["out"]).is_file() and stored_request(spec["out"]) == _request(spec)
+    return result_done(spec["out"], _request(spec))
 
 
 # ----------------------------------------------------------------------------- training
