@@ -36,7 +36,6 @@ linear-Gaussian decoder of the tests), or such a callable itself.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 import warnings
@@ -50,6 +49,7 @@ import pyro
 import torch
 from torch import Tensor
 
+from ppl_ood.atomic import write_json_atomic
 from ppl_ood.config import choose
 from ppl_ood.inference.hmc import (
     BatchedHMC,
@@ -171,7 +171,7 @@ class MCMCResult:
         """Write ``mcmc.json`` (this record) and ``mcmc.nc`` (the InferenceData, via arviz)."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "mcmc.json").write_text(json.dumps(self.to_dict(), indent=2))
+        write_json_atomic(out / "mcmc.json", self.to_dict(), indent=2, sort_keys=False)
         if self.idata is not None:
             self.idata.to_netcdf(str(out / "mcmc.nc"), engine="h5netcdf")
         return out

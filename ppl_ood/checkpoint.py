@@ -114,9 +114,11 @@ def write_metadata(path: str | Path, meta: dict) -> Path:
     it is not a signature: whoever edits the file on purpose can seal it again, and the loaders'
     own checks (manifest, tensor checksum, bounds of every config) still apply.
     """
-    meta = json.loads(json.dumps(meta, default=_json_default))  # what the file will hold
+    from ppl_ood.atomic import json_safe
+
+    meta = json_safe(json.loads(json.dumps(meta, default=_json_default)))  # what the file holds
     meta["meta_sha256"] = metadata_sha256(meta)
-    text = json.dumps(meta, indent=2, sort_keys=True)
+    text = json.dumps(meta, indent=2, sort_keys=True, allow_nan=False)  # strict JSON
     return write_text_atomic(_dir_of(path) / META_FILE, text)
 
 

@@ -205,7 +205,7 @@ def _unmap_json(data: bytes, rel: str, root: Path, driver_cwd: str, abs_dir: str
         meta = json.loads(text)
         if "meta_sha256" in meta:
             meta["meta_sha256"] = metadata_sha256(meta)
-            text = json.dumps(meta, indent=2, sort_keys=True)
+            text = json.dumps(meta, indent=2, sort_keys=True, allow_nan=False)
     return text.encode("utf-8")
 
 

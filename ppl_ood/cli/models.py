@@ -299,7 +299,7 @@ def _predict(args: argparse.Namespace) -> int:
     refuse_overlap(args.out, "--out", inputs)
     check_prediction_out(args.out, args.overwrite)
 
-    from ppl_ood.atomic import write_text_atomic
+    from ppl_ood.atomic import write_json_atomic
     from ppl_ood.parallel import run_tasks
     from ppl_ood.ray_engine import ray_gpus
     from ppl_ood.workflow import predict_job
@@ -324,6 +324,6 @@ def _predict(args: argparse.Namespace) -> int:
         else:
             out = predict_job(job)
         n = out["config"]["motions"]
-        write_text_atomic(args.out, json.dumps(out, indent=1))
+        write_json_atomic(args.out, out, indent=1, sort_keys=False)  # strict JSON
     print(f"ppl-ood predict: wrote {n} motions to {args.out}", file=sys.stderr)
     return 0

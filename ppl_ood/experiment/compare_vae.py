@@ -47,6 +47,18 @@ def folder_name(setting: str) -> str:
     return "".join(c if c.isalnum() or c in "-." else "-" for c in setting).strip("-")
 
 
+def _nan_for_null(result: dict) -> dict:
+    """A stored result with its missing scores (``null``: strict JSON's NaN) as NaN again."""
+    def scores(d: dict) -> dict:
+        return {k: float("nan") if v is None and k.startswith("auroc") else v for k, v in d.items()}
+
+    out = {k: scores(v) if isinstance(v, dict) and k not in ("request", "config") else v
+           for k, v in result.items()}  # fmt: skip
+    if "val_bits_per_dim" in out and out["val_bits_per_dim"] is None:
+        out["val_bits_per_dim"] = float("nan")
+    return out
+
+
 def _auroc_of(vae, judge, images, actions, crashed, encoder, decode, samples, seed) -> float:
     from ppl_ood.evaluation.metrics import auroc
     from ppl_ood.inference.batched import predict_motions
@@ -103,8 +115,8 @@ def setting_task(spec: dict) -> dict:
     out = Path(spec["metrics"])
     if out.is_file():
         done = json.loads(out.read_text())
-        if done.get("request") == spec:
-            return done
+        if done.get("request") == spec:  # a missing score (NaN) is null in strict JSON
+            return _nan_for_null(done)
     torch.set_num_threads(1)
     cfg = TrainConfig(**spec["train"])
     ck = {"out": spec["checkpoint"], "train_files": spec["train_files"], "vae": None}
