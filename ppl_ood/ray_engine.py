@@ -197,15 +197,23 @@ def _unmap_json(data: bytes, rel: str, root: Path, driver_cwd: str, abs_dir: str
     if str(root) not in text:
         return data
     text = text.replace(f"{root}/{abs_dir}", "").replace(str(root), driver_cwd)
-    if Path(rel).name == "meta.json":  # a checkpoint: its seal covers the paths
-        import json
+    import json
 
-        from ppl_ood.checkpoint import metadata_sha256
+    from ppl_ood.checkpoint import metadata_sha256
+    from ppl_ood.config import SEAL, json_sha256
 
-        meta = json.loads(text)
-        if "meta_sha256" in meta:
-            meta["meta_sha256"] = metadata_sha256(meta)
-            text = json.dumps(meta, indent=2, sort_keys=True, allow_nan=False)
+    try:
+        obj = json.loads(text)
+    except ValueError:
+        return text.encode("utf-8")
+    # a seal covers the paths: a checkpoint's meta.json, a sealed JSON (train_request.json, ...)
+    if Path(rel).name == "meta.json" and isinstance(obj, dict) and "meta_sha256" in obj:
+        obj["meta_sha256"] = metadata_sha256(obj)
+        text = json.dumps(obj, indent=2, sort_keys=True, allow_nan=False)
+    elif isinstance(obj, dict) and SEAL in obj:
+        body = {k: v for k, v in obj.items() if k != SEAL}
+        text = json.dumps(body | {SEAL: json_sha256(body)}, indent=1, sort_keys=True,
+                          allow_nan=False) + "\n"  # fmt: skip
     return text.encode("utf-8")
 
 

@@ -471,10 +471,10 @@ def _resume_problem(out: Path, request: dict, kind: str | None, force: bool) -> 
     state, a state of this kind; a finished checkpoint of other settings is never continued
     (``--overwrite`` replaces it). ``force`` lets a resume state of other settings (or without
     a request) be continued, never one of another kind, and never a finished checkpoint
-    without a resume state.
+    without a resume state. The request file is sealed (``content_sha256``): one edited by
+    hand, damaged or written before the seal existed refuses the resume like a missing one.
     """
-    import json
-
+    from ppl_ood.atomic import read_sealed_json
     from ppl_ood.checkpoint import META_FILE, CheckpointError, read_metadata
 
     states = resume_states(out)
@@ -502,14 +502,11 @@ def _resume_problem(out: Path, request: dict, kind: str | None, force: bool) -> 
             f"--resume: {out} holds {what} but no {REQUEST_FILE}, so whether it was started "
             f"with these settings and data cannot be checked; {again}{can_force}"
         )
-    try:
-        old = json.loads(side.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, RecursionError, ValueError):
-        old = None
-    if not isinstance(old, dict):
+    old, damage = read_sealed_json(side)
+    if old is None:
         if force and states:
             return None
-        return f"--resume: {side} is not readable JSON (damaged); {again}{can_force}"
+        return f"--resume: {side} {damage}; {again}{can_force}"
     try:
         diff = _differences(old, request)
     except RecursionError:  # nested deeper than any request: a crafted or damaged file
@@ -573,7 +570,7 @@ def check_resume(
     else:
         _drop_resume_states(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / REQUEST_FILE, request)
+    write_json_atomic(out / REQUEST_FILE, request, seal=True)
 
 
 def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:

@@ -2,10 +2,10 @@
 
 Every test here failed on the code before its fix: ``--resume`` that turned a predictor's resume
 state into a VAE, replaced a finished checkpoint of other settings or continued a run without
-its request; two files of one environment and seed trained together; tracebacks (a bad
-``rng.torch``, ``--lr 1e30``, a deeply nested ``meta.json``); ``--device cuda:abc`` passing the
-name check; ``generate --resume`` shrinking a finished file; ``predict --out newdir/`` writing a
-file ``newdir``; ``--env a --env b`` keeping ``b``.
+its request (or with it edited); two files of one environment and seed trained together;
+tracebacks (a bad ``rng.torch``, ``--lr 1e30``, a deeply nested ``meta.json``); ``--device
+cuda:abc`` passing the name check; ``generate --resume`` shrinking a finished file; ``predict
+--out newdir/`` writing a file ``newdir``; ``--env a --env b`` keeping ``b``.
 """
 
 from __future__ import annotations
@@ -115,6 +115,19 @@ def test_resume_without_its_request_file_is_refused(made, capsys, tmp_path):
     request = json.loads((ck / "train_request.json").read_text())
     assert request["train_config"]["lr"] == 0.01
     assert read_metadata(ck / "resume")["train_config"]["lr"] == 0.01
+
+
+def test_an_edited_request_file_is_refused_like_a_missing_one(made, capsys, tmp_path):
+    """train_request.json was read unsealed: edited to say lr 0.01, it let an lr 0.001 run go on."""
+    ck = _interrupted(made, tmp_path)
+    side = ck / "train_request.json"
+    request = json.loads(side.read_text())
+    request["train_config"]["lr"] = 0.01  # the seal left as it was
+    side.write_text(json.dumps(request))
+    before = tree_sha(ck)
+    code, err = run(_train_det(made, ck, "--epochs", "2", "--resume", "--lr", "0.01"), capsys)
+    assert code == 2 and "does not match its content_sha256" in err and str(side) in err
+    assert tree_sha(ck) == before
 
 
 def test_a_damaged_rng_state_in_a_resume_state_is_refused(made, capsys, tmp_path):
