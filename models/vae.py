@@ -47,7 +47,12 @@ from ppl_ood.models.pixel_likelihood import (
     get_likelihood,
 )
 from ppl_ood.models.pyro_params import bind_module, bind_param, data_plate
-from ppl_ood.models.validate import IMAGE_CHW, validate_images, validate_num_samples
+from ppl_ood.models.validate import (
+    IMAGE_CHW,
+    validate_images,
+    validate_num_samples,
+    validate_vae_config,
+)
 
 __all__ = [
     "LEVELS",
@@ -119,7 +124,9 @@ class VAE(nn.Module):
 
     Raises:
         UnknownNameError: For an unknown ``likelihood`` or ``pixel_scale`` (lists the names).
-        ValueError: For a non-positive ``latent_dim`` or channel count.
+        ValueError: For a ``latent_dim`` or channel count outside the bounds of
+            :func:`~ppl_ood.models.validate.validate_vae_config` (checked before any module is
+            built), or a ``kl_weight`` or ``init_log_scale`` that is not finite.
     """
 
     def __init__(
@@ -133,16 +140,12 @@ class VAE(nn.Module):
         kl_weight: float = 1.0,
     ) -> None:
         super().__init__()
-        if isinstance(latent_dim, bool) or not isinstance(latent_dim, int) or latent_dim < 1:
-            raise ValueError(f"latent_dim: must be a positive integer, got {latent_dim!r}")
-        if len(channels) != 3 or any(int(c) < 1 for c in channels):
-            raise ValueError(f"channels: expected three positive filter counts, got {channels!r}")
+        # every size bounded before any module is built (models/validate.py states the bounds)
+        validate_vae_config(latent_dim, channels, kl_weight, init_log_scale)
         self.latent_dim = int(latent_dim)
         self.pixel_likelihood = get_likelihood(likelihood, "likelihood")
         self.likelihood_name = self.pixel_likelihood.name
         self.pixel_scale = choose(PixelScale, pixel_scale, "pixel_scale")
-        if isinstance(kl_weight, bool) or not isinstance(kl_weight, int | float) or kl_weight <= 0:
-            raise ValueError(f"kl_weight: must be a number > 0, got {kl_weight!r}")
         self.kl_weight = float(kl_weight)
         self.channels = tuple(int(c) for c in channels)
         self.init_log_scale = float(init_log_scale)

@@ -11,6 +11,8 @@ are stated here once and a test checks that they agree with ``ppl_ood.sim.car``.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -154,8 +156,114 @@ def validate_batch(
         validate_collided(collided, batch=b)
 
 
+# ----------------------------------------------------------------------------- config sizes
+# Every size a model config may ask for is bounded here, before any module is built: a config
+# read back from a checkpoint or an experiment TOML (edited by hand, or resealed) cannot make
+# ppl-ood allocate gigabytes before it is refused. Each bound is far above what the paper and the
+# presets use (32 latents, filters 32/64/128, 5 members, 100 samples).
+
+#: Largest VAE latent dimension.
+MAX_LATENT_DIM = 1024
+#: Largest filter count of a VAE convolution.
+MAX_CHANNELS = 1024
+#: Most members of an ensemble (``num_members`` of ``bootstrap``).
+MAX_MEMBERS = 100
+#: Most Monte Carlo / importance samples per call.
+MAX_SAMPLES = 100_000
+#: Most parameters of one VAE (200 MB of float32; the paper's VAE has about 1.1 million).
+MAX_PARAMETERS = 50_000_000
+
+
+def check_count(value: object, arg: str, lo: int = 1, hi: int | None = None) -> int:
+    """Return ``value`` as an int in ``[lo, hi]`` (a size or a count of a model config).
+
+    Raises:
+        ValueError: Naming ``arg``, the value and the bounds.
+    """
+    ok = not isinstance(value, bool) and isinstance(value, int)
+    if not ok or value < lo or (hi is not None and value > hi):
+        what = "a positive integer" if lo == 1 else f"an integer >= {lo}"
+        if hi is not None:
+            what += f" (at most {hi:,})"
+        raise ValueError(f"{arg}: must be {what}, got {value!r}")
+    return int(value)
+
+
+def check_number(
+    value: object, arg: str, lo: float | None = None, hi: float | None = None, *,
+    positive: bool = False,
+) -> float:  # fmt: skip
+    """Return ``value`` as a finite float (``> 0`` with ``positive``; in ``[lo, hi]`` if given).
+
+    Raises:
+        ValueError: Naming ``arg``, the value and what it must be.
+    """
+    ok = not isinstance(value, bool) and isinstance(value, int | float)
+    if ok:
+        v = float(value)
+        ok = math.isfinite(v) and not (positive and v <= 0)
+        ok = ok and (lo is None or v >= lo) and (hi is None or v <= hi)
+    if not ok:
+        need = "a finite number" + (" > 0" if positive else "")
+        if lo is not None or hi is not None:
+            need += f" in [{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
+        raise ValueError(f"{arg}: must be {need}, got {value!r}")
+    return float(value)
+
+
+def vae_parameters(latent_dim: int, channels: tuple[int, int, int], out_channels: int) -> int:
+    """The number of parameters of :class:`~ppl_ood.models.vae.VAE` (computed, nothing built).
+
+    Args:
+        latent_dim: Latents ``L``.
+        channels: The three encoder filter counts (the decoder mirrors them).
+        out_channels: The decoder's output channels (3, or 6 with a per-pixel scale).
+    """
+    c0 = IMAGE_CHW[0]
+    c1, c2, c3 = channels
+    flat = c3 * 5 * 8
+    conv = lambda i, o: i * o * 25 + o  # noqa: E731 - a 5x5 (transposed) conv and its bias
+    encoder = conv(c0, c1) + conv(c1, c2) + conv(c2, c3) + flat * 2 * latent_dim + 2 * latent_dim
+    decoder = latent_dim * flat + flat + conv(c3, c2) + conv(c2, c1) + conv(c1, out_channels)
+    return encoder + decoder + c0  # + the per-channel log-scale
+
+
+def validate_vae_config(
+    latent_dim: object, channels: object, kl_weight: object, init_log_scale: object
+) -> None:
+    """Bound the sizes of a VAE config and check its numbers, before any module is built.
+
+    ``latent_dim`` in [1, :data:`MAX_LATENT_DIM`], three ``channels`` in [1, :data:`MAX_CHANNELS`],
+    at most :data:`MAX_PARAMETERS` parameters, ``kl_weight`` finite and > 0, ``init_log_scale``
+    finite.
+
+    Raises:
+        ValueError: Naming the key, the value and the bounds.
+    """
+    latent = check_count(latent_dim, "latent_dim", 1, MAX_LATENT_DIM)
+    ok = isinstance(channels, list | tuple) and len(channels) == 3
+    if not ok or not all(not isinstance(c, bool) and isinstance(c, int) for c in channels):
+        ok = False
+    if not ok or not all(1 <= c <= MAX_CHANNELS for c in channels):
+        raise ValueError(
+            f"channels: expected three positive filter counts (each at most {MAX_CHANNELS}), "
+            f"got {channels!r}"
+        )
+    chans = tuple(int(c) for c in channels)
+    check_number(kl_weight, "kl_weight", positive=True)
+    check_number(init_log_scale, "init_log_scale", -20.0, 20.0)
+    n = vae_parameters(latent, chans, 2 * IMAGE_CHW[0])
+    if n > MAX_PARAMETERS:
+        raise ValueError(
+            f"latent_dim, channels: {latent} latents and filters {list(chans)} make a VAE of up "
+            f"to {n:,} parameters, more than the {MAX_PARAMETERS:,} allowed; use fewer"
+        )
+
+
 def validate_num_samples(num_samples: int, arg: str = "num_samples") -> int:
-    """Check a positive integer sample count and return it."""
+    """Check a sample count in [1, :data:`MAX_SAMPLES`] and return it."""
     if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
         raise ValueError(f"{arg}: must be a positive integer, got {num_samples!r}")
+    if num_samples > MAX_SAMPLES:
+        raise ValueError(f"{arg}: must be at most {MAX_SAMPLES:,}, got {num_samples:,}")
     return num_samples

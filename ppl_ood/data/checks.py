@@ -7,22 +7,48 @@ from pathlib import Path
 
 import numpy as np
 
+MAX_MOTIONS = 1_000_000
+"""The most motions of one environment (33 times the paper's 30,000; a file of about 7 GB)."""
 
-def check_positive(value: object, arg: str) -> int:
-    """Return ``value`` as an int >= 1.
+#: The most each count option may be, by its name (every command that takes it): checked with
+#: :func:`check_positive` before any work, so ``--motions 10**12`` is refused at once instead of
+#: planning a billion shards. Each bound is far beyond what the presets use.
+MOST: dict[str, int] = {
+    "--motions": MAX_MOTIONS,
+    "--shard-size": MAX_MOTIONS,
+    "--limit": MAX_MOTIONS,
+    "--workers": 1024,
+    "--epochs": 10_000,
+    "--batch-size": 65_536,
+    "--samples": 100_000,
+    "--members": 100,
+    "--latent-dim": 1024,
+    "--mcmc-chains": 64,
+    "--steps": 100_000,
+    "--candidates": 10_000,
+}
+
+
+def check_positive(value: object, arg: str, most: int | None = None) -> int:
+    """Return ``value`` as an int in ``[1, most]``.
 
     Args:
         value: What the user gave.
         arg: The option's name, for the message (``"--motions"``).
+        most: The largest value allowed; default :data:`MOST` of ``arg`` (no bound if absent).
 
     Returns:
         ``int(value)``.
 
     Raises:
-        ValueError: Naming ``arg``, the value and an example, if it is not an integer >= 1.
+        ValueError: Naming ``arg``, the value and an example, if it is not an integer >= 1, or
+            the bound if it is larger.
     """
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{arg}: must be a positive integer, got {value!r}; pass e.g. {arg} 100")
+    most = MOST.get(arg) if most is None else most
+    if most is not None and value > most:
+        raise ValueError(f"{arg}: must be at most {most:,}, got {int(value):,}")
     return int(value)
 
 

@@ -23,6 +23,12 @@ Every file written since the attribute existed carries ``content_sha256``: the S
 other attributes (canonical JSON) and of every dataset's bytes. :func:`read_motions` of a whole
 file checks it, so a flipped byte that still decompresses, or an edit by hand, is refused
 (reads of selected rows, and files without the attribute, are not checked).
+
+Before anything is read, :func:`open_motions` checks what a file *declares*: every dataset is a
+plain one stored in the file itself (no external storage, no virtual dataset, no soft or external
+link: those would read other files), every chunk its shape declares was written (a tiny file that
+declares millions of motions is refused, not read as zeros), and its motions fit in memory
+(:func:`memory_limit`: half the machine's memory, or ``$PPL_OOD_MAX_BYTES``).
 """
 
 from __future__ import annotations
@@ -69,6 +75,16 @@ DATASETS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
 #: The datasets of crash attribution (absent from version-1 files).
 ATTRIBUTION = ("hit_kind", "hit_index", "hit_step")
 
+#: Bytes one motion takes in memory, all datasets together (6,912 of them the image).
+ROW_BYTES = sum(int(dtype.itemsize) * int(np.prod(tail, dtype=np.int64)) for dtype, tail in
+                DATASETS.values())  # fmt: skip
+
+#: The environment variable that sets the most bytes a motions file may need in memory.
+MAX_BYTES_ENV = "PPL_OOD_MAX_BYTES"
+
+#: Without :data:`MAX_BYTES_ENV`, the share of the machine's physical memory a file may need.
+MEMORY_FRACTION = 0.5
+
 #: motions per HDF5 chunk (the images chunk is 256 * 6912 bytes, about 1.8 MB before compression)
 CHUNK_MOTIONS = 256
 COMPRESSION = "gzip"
@@ -77,6 +93,66 @@ COMPRESSION_OPTS = 1
 
 class DataFileError(ValueError):
     """A motions file that is missing, unreadable or does not follow the data contract."""
+
+
+def _size(n: int) -> str:
+    """``n`` bytes for a message: ``12.9 GiB (13,852,000,000 bytes)``."""
+    unit = next((u for u in ("TiB", "GiB", "MiB", "KiB") if n >= 1024 ** ("KMGT".index(u[0]) + 1)),
+                "B")  # fmt: skip
+    scaled = n / 1024 ** ("KMGT".index(unit[0]) + 1) if unit != "B" else n
+    return f"{scaled:.3g} {unit} ({n:,} bytes)"
+
+
+def memory_limit() -> tuple[int, str]:
+    """The most bytes the arrays of one motions file may take in memory, and where it comes from.
+
+    ``$PPL_OOD_MAX_BYTES`` (a positive integer of bytes) when set; otherwise
+    :data:`MEMORY_FRACTION` of the machine's physical memory (16 GiB assumed where the system
+    does not say).
+
+    Returns:
+        ``(bytes, what set it)``, the second for messages.
+
+    Raises:
+        DataFileError: If ``$PPL_OOD_MAX_BYTES`` is set but not a positive integer.
+    """
+    raw = os.environ.get(MAX_BYTES_ENV, "").strip()
+    if raw:
+        try:
+            n = int(raw)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise DataFileError(
+                f"${MAX_BYTES_ENV}: must be a positive integer of bytes, got {raw!r}; e.g. "
+                f"{MAX_BYTES_ENV}={64 * 2**30} for 64 GiB, or unset it (half the memory)"
+            )
+        return n, f"${MAX_BYTES_ENV}"
+    try:
+        total = int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):  # pragma: no cover - not a POSIX system
+        total = 16 * 2**30
+    return int(total * MEMORY_FRACTION), f"{MEMORY_FRACTION:.0%} of this machine's memory"
+
+
+def check_memory(nbytes: int, where: str, what: str) -> None:
+    """Refuse to read ``nbytes`` into memory when that exceeds :func:`memory_limit`.
+
+    Args:
+        nbytes: What the read would allocate.
+        where: The file (or files), for the message.
+        what: What needs the bytes (``"its 2000000 motions"``), for the message.
+
+    Raises:
+        DataFileError: Naming the file, the bytes needed, the limit and how to raise it.
+    """
+    limit, source = memory_limit()
+    if nbytes > limit:
+        raise DataFileError(
+            f"{where}: {what} need {_size(nbytes)} of memory, more than the limit of "
+            f"{_size(limit)} ({source}); raise it with {MAX_BYTES_ENV}=<bytes> if the machine "
+            "has the memory, or use fewer motions"
+        )
 
 
 #: What h5py raises on a corrupt file past its superblock (a damaged header, B-tree or filter).
@@ -338,6 +414,7 @@ def open_motions(path: str | Path) -> h5py.File:
             f"{path}: not a readable HDF5 file (truncated or corrupt: {err}); {REGENERATE}"
         ) from None
     try:
+        _check_links(f, path)
         version = f.attrs.get("schema_version")
         if version is None:
             raise DataFileError(f"{path}: no 'schema_version' attribute; {REGENERATE}")
@@ -346,7 +423,10 @@ def open_motions(path: str | Path) -> h5py.File:
                 f"{path}: schema_version {int(version)} is not a supported version "
                 f"{READABLE_VERSIONS}; {REGENERATE} with this version of ppl-ood"
             )
-        check_arrays({k: f[k] for k in DATASETS if k in f}, where=str(path), version=int(version))
+        n = check_arrays(
+            {k: f[k] for k in DATASETS if k in f}, where=str(path), version=int(version)
+        )
+        _check_storage(f, path, n)
     except DataFileError:
         f.close()
         raise
@@ -359,6 +439,53 @@ def open_motions(path: str | Path) -> h5py.File:
         f.close()
         raise
     return f
+
+
+def _check_links(f: h5py.File, path: Path) -> None:
+    """Refuse soft and external links at the root (read without following them)."""
+    for name in f:  # iterating the names follows no link
+        link = f.get(name, getlink=True)
+        if isinstance(link, h5py.HardLink):
+            continue
+        if isinstance(link, h5py.ExternalLink):
+            kind = f"an external link to {link.filename}:{link.path}"
+        elif isinstance(link, h5py.SoftLink):
+            kind = f"a soft link to {link.path}"
+        else:  # pragma: no cover - h5py knows no other kind
+            kind = f"a link of another kind ({type(link).__name__})"
+        raise DataFileError(
+            f"{path}: {name!r} is {kind}; a motions file holds its data itself and ppl-ood "
+            f"follows no link; {REGENERATE}"
+        )
+
+
+def _check_storage(f: h5py.File, path: Path, n: int) -> None:
+    """Each dataset is stored in the file itself and whole, and the motions fit in memory."""
+    for name in DATASETS:
+        if name not in f:
+            continue
+        d = f[name]
+        if d.is_virtual or d.external:
+            kind = "a virtual dataset" if d.is_virtual else "stored in external file(s)"
+            raise DataFileError(
+                f"{path}: dataset {name!r} is {kind}; a motions file holds its data itself and "
+                f"ppl-ood reads no other file; {REGENERATE}"
+            )
+        if n == 0:
+            continue
+        if d.chunks is not None:
+            need = int(np.prod([-(-s // c) for s, c in zip(d.shape, d.chunks)], dtype=np.int64))
+            have = int(d.id.get_num_chunks())
+        else:
+            need = int(n * d.dtype.itemsize * np.prod(d.shape[1:], dtype=np.int64))
+            have = int(d.id.get_storage_size())
+        if have < need:
+            raise DataFileError(
+                f"{path}: declares {n} motions, but dataset {name!r} stores only part of them "
+                f"({have} of {need} {'chunks' if d.chunks is not None else 'bytes'} written): "
+                f"cut short, or not written by ppl-ood; {REGENERATE}"
+            )
+    check_memory(n * ROW_BYTES, str(path), f"its {n} motions")
 
 
 def num_motions(path: str | Path) -> int:
@@ -376,7 +503,9 @@ def crash_shares(path: str | Path) -> dict[str, float] | None:
         if "hit_kind" not in f:
             return None
         crashed = np.asarray(f["collided"][:, CRASH_STEP_2S]).astype(bool)
-        kinds = np.asarray(f["hit_kind"])[crashed]
+        kinds = np.asarray(f["hit_kind"])
+        _refuse(kinds >= len(HIT_KINDS), _BAD_KIND, str(path), np.arange(len(kinds)), REGENERATE)
+        kinds = kinds[crashed]
     if not len(kinds):
         return {}
     counts = np.bincount(kinds, minlength=len(HIT_KINDS))
@@ -435,7 +564,9 @@ def read_motions(path: str | Path, rows: slice | np.ndarray | None = None) -> Mo
                 f"{path}: cannot read the data (truncated or corrupt: {err}); {REGENERATE}"
             ) from None
         row_ids = np.arange(int(f["actions"].shape[0]))[sel]
-        check_values(arrays["actions"], arrays["collided"], str(path), row_ids)
+        hits = {k: arrays[k] for k in ATTRIBUTION if k in arrays}
+        check_values(arrays["actions"], arrays["collided"], str(path), row_ids,
+                     pose=arrays["pose"], **hits)  # fmt: skip
         seal = attrs.get(CONTENT_ATTR)
         if rows is None and seal is not None and attrs.get("schema_version") == SCHEMA_VERSION:
             if content_sha256(attrs, arrays) != seal:
@@ -446,12 +577,28 @@ def read_motions(path: str | Path, rows: slice | np.ndarray | None = None) -> Mo
         return MotionArrays(**arrays, attrs=attrs)
 
 
+_BAD_KIND = f"has a hit_kind that is not a code of {list(HIT_KINDS)} (0 to {len(HIT_KINDS) - 1})"
+
+
+def _refuse(mask: np.ndarray, what: str, where: str, rows: np.ndarray, fix: str) -> None:
+    """Raise naming the first row of ``mask`` (and how many more) unless ``mask`` is all False."""
+    bad = np.flatnonzero(mask)
+    if len(bad):
+        r = bad[0]
+        raise DataFileError(f"{where}: row {int(rows[r])} (and {len(bad) - 1} more) {what}; {fix}")
+
+
 def check_values(
     actions: np.ndarray,
     collided: np.ndarray,
     where: str,
     rows: np.ndarray | None = None,
     fix: str = REGENERATE,
+    *,
+    pose: np.ndarray | None = None,
+    hit_kind: np.ndarray | None = None,
+    hit_index: np.ndarray | None = None,
+    hit_step: np.ndarray | None = None,
 ) -> None:
     """Refuse actions outside [-1, 1] (or not finite) and labels that are not cumulative 0/1.
 
@@ -461,6 +608,10 @@ def check_values(
         where: The file, for the message.
         rows: (N,) the rows' indices in the file (for the message); ``arange(N)`` if None.
         fix: What the message suggests.
+        pose: (N, 3) start poses, when given: finite.
+        hit_kind: (N,) when given: codes into :data:`HIT_KINDS`.
+        hit_index: (N,) when given: an object index, -1 (a wall) or -2 (free).
+        hit_step: (N,) when given: a step in [0, 16) or -1 (free).
 
     Raises:
         DataFileError: Naming the file, the first bad row and what is wrong with it.
@@ -468,12 +619,7 @@ def check_values(
     rows = np.arange(len(actions)) if rows is None else np.asarray(rows)
 
     def refuse(mask: np.ndarray, what: str) -> None:
-        bad = np.flatnonzero(mask)
-        if len(bad):
-            r = bad[0]
-            raise DataFileError(
-                f"{where}: row {int(rows[r])} (and {len(bad) - 1} more) {what}; {fix}"
-            )
+        _refuse(mask, what, where, rows, fix)
 
     a = np.asarray(actions, dtype=np.float64)
     refuse(~np.isfinite(a).all(1) | (np.abs(a) > 1.0).any(1),
@@ -482,3 +628,12 @@ def check_values(
     refuse(~np.isin(y, (0, 1)).all(1), "has labels other than 0 and 1")
     back = (np.diff(y.astype(np.int16), axis=1) < 0).any(1)
     refuse(back, "has labels that go from 1 back to 0 (a crash is final: labels are cumulative)")
+    if pose is not None:
+        refuse(~np.isfinite(np.asarray(pose, dtype=np.float64)).all(1), "has a pose not finite")
+    if hit_kind is not None:
+        refuse(np.asarray(hit_kind) >= len(HIT_KINDS), _BAD_KIND)
+    if hit_index is not None:
+        refuse(np.asarray(hit_index) < -2, "has a hit_index below -2 (-1 a wall, -2 free)")
+    if hit_step is not None:
+        s = np.asarray(hit_step)
+        refuse((s < -1) | (s >= HORIZON), f"has a hit_step outside [-1, {HORIZON - 1}]")

@@ -13,7 +13,13 @@ An experiment is a TOML file (``ppl_ood/experiment/presets/<name>.toml``, or a u
   ``batch``) and its own options (``num_chains``, ``warmup_steps`` of ``mcmc``).
 
 The tables ``vae``, ``families`` and ``encoders`` may also appear inside a preset
-(``[presets.quick.vae]``), overriding key by key. Every unknown key is an error that names it.
+(``[presets.quick.vae]``), overriding key by key. Every unknown key is an error that names it,
+and every value is checked when the file is loaded, before any stage: numbers finite, counts
+within :data:`SETTING_BOUNDS`, :data:`VAE_BOUNDS` (and the VAE's own,
+:func:`ppl_ood.models.validate.validate_vae_config`), :data:`ENCODER_SETTING_BOUNDS` and, for
+the options of families and encoders, :data:`OPTION_COUNT_BOUNDS`, :data:`OPTION_POSITIVE`,
+:data:`OPTION_FRACTIONS` and the types of the constructor's defaults; an encoder's record or cache
+folder must be a folder (or not exist yet).
 :func:`load_experiment` resolves one preset into a frozen :class:`ExperimentConfig`;
 :func:`ppl_ood.experiment.reproduce` runs it into a run folder, stage by stage:
 
@@ -53,6 +59,7 @@ from pathlib import Path
 from typing import Any
 
 from ppl_ood.config import unknown_name
+from ppl_ood.data.checks import MAX_MOTIONS  # the most motions per environment
 
 #: Folder of the builtin experiment configs.
 EXPERIMENTS_DIR = Path(__file__).parent / "presets"
@@ -208,6 +215,75 @@ ENCODER_EXPERIMENT_KEYS = ("families", "motions", "batch")
 
 #: Motions per prediction call unless an encoder's table says ``batch``.
 DEFAULT_PREDICT_BATCH = 32
+
+#: ``(lowest, highest)`` of every numeric setting, checked when the file is loaded (before the
+#: data stage), so that a slip (``motions = 10^12``, ``nll_samples = 10^9``) is refused at once
+#: instead of running out of memory or for hours. Each bound is far beyond the presets.
+SETTING_BOUNDS: dict[str, tuple[float, float]] = {
+    "motions": (1, MAX_MOTIONS),
+    "data_seed": (0, 2**63 - 1),
+    "val_fraction": (0.0, 1.0),  # and strictly inside: see validate()
+    "predictor_epochs": (1, 10_000),
+    "batch_size": (1, 65_536),
+    "lr": (0.0, 1.0),  # and > 0
+    "patience": (1, 10_000),
+    "samples": (2, 10_000),
+    "test_motions": (2, MAX_MOTIONS),
+    "train_eval_motions": (2, MAX_MOTIONS),
+    "nll_samples": (1, 10_000),
+    "recon_images": (0, 100),
+    "latent_images": (0, 1_000),
+    "latent_samples": (0, 100),
+    "drive_steps": (0, 100_000),
+}
+
+#: The most points of the latent map (``latent_images * latent_samples`` per group): its t-SNE
+#: holds a matrix of every pair.
+MAX_LATENT_POINTS = 5_000
+
+#: ``(lowest, highest)`` of the ``[vae]`` counts (``latent_dim`` is bounded by
+#: :func:`ppl_ood.models.validate.validate_vae_config`).
+VAE_BOUNDS: dict[str, tuple[int, int]] = {"epochs": (1, 10_000)}
+
+#: ``(lowest, highest)`` of the ``motions`` and ``batch`` of an ``[encoders.<name>]`` table.
+ENCODER_SETTING_BOUNDS: dict[str, tuple[int, int]] = {"motions": (0, MAX_MOTIONS),
+                                                      "batch": (1, 65_536)}  # fmt: skip
+
+#: Bounds of the counts among the family and encoder options, by option name, whichever part
+#: takes them (a plugin's option of the same name too): ``(lowest, highest)``.
+OPTION_COUNT_BOUNDS: dict[str, tuple[int, int]] = {
+    "num_members": (1, 100),
+    "num_chains": (1, 64),
+    "warmup_steps": (0, 100_000),
+    "draws_per_chain": (1, 100_000),
+    "num_particles": (1, 100_000),
+    "mode_steps": (0, 100_000),
+    "newton_steps": (0, 100),
+    "num_starts": (1, 1_000),
+    "num_moves": (0, 1_000),
+    "final_moves": (0, 1_000),
+    "leapfrog_steps": (1, 1_000),
+    "max_leapfrog": (1, 1_000),
+    "max_tree_depth": (1, 16),
+    "max_temperatures": (1, 10_000),
+    "latent_dim": (1, 1_024),
+}
+
+#: Family and encoder options that must be finite and > 0 (scales, weights, step sizes).
+OPTION_POSITIVE = (
+    "prior_scale",
+    "init_scale",
+    "kl_weight",
+    "temperature",
+    "mixture_sigma1",
+    "mixture_sigma2",
+    "reference_scale",
+    "step_size",
+    "trajectory_length",
+)
+
+#: Family and encoder options that must lie strictly between 0 and 1.
+OPTION_FRACTIONS = ("mixture_pi", "init_rate", "ess_target", "target_accept")
 
 #: Keys of the ``[experiment]`` table.
 HEAD_KEYS = (

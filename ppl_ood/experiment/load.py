@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import inspect
 import math
 import tomllib
 from pathlib import Path
@@ -17,11 +18,18 @@ from typing import Any
 
 from ppl_ood.config import choose, unknown_name
 from ppl_ood.experiment.config import (
+    ENCODER_SETTING_BOUNDS,
     HEAD_KEYS,
+    MAX_LATENT_POINTS,
+    OPTION_COUNT_BOUNDS,
+    OPTION_FRACTIONS,
+    OPTION_POSITIVE,
+    SETTING_BOUNDS,
     SETTING_NAMES,
     SETTINGS,
     TABLES,
     TRAIN_SET,
+    VAE_BOUNDS,
     VAE_DEFAULTS,
     ExperimentConfig,
     Preset,
@@ -36,15 +44,21 @@ def _coerce(key: str, value: Any, where: str) -> Any:
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
             raise ValueError(f"{where}: key {key!r} must be a list of names, got {value!r}")
         return tuple(value)
+    lo, hi = SETTING_BOUNDS.get(key, (0, None))
+    span = f"in [{lo:,}, {hi:,}]" if hi is not None else f">= {lo}"
     if kind in ("int", int):
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
             raise ValueError(f"{where}: key {key!r} must be an integer >= 0, got {value!r}")
+        if not lo <= value <= (hi if hi is not None else value):  # before any stage or work
+            raise ValueError(f"{where}: key {key!r} must be an integer {span}, got {value:,}")
         return value
     if kind in ("float", float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"{where}: key {key!r} must be a number, got {value!r}")
         if not math.isfinite(value):  # checked when the file is loaded, before any stage
             raise ValueError(f"{where}: key {key!r} must be a finite number, got {value!r}")
+        if not lo <= value <= (hi if hi is not None else value):
+            raise ValueError(f"{where}: key {key!r} must be a number {span}, got {value!r}")
         return float(value)
     if not isinstance(value, str):
         raise ValueError(f"{where}: key {key!r} must be a string, got {value!r}")
@@ -216,16 +230,85 @@ def resolve_vae(table: dict, where: str) -> dict[str, Any]:
             ok = isinstance(v, str)
             need = "a string"
         elif isinstance(default, float):
-            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and v > 0
-            need = "a number > 0"
+            ok = not isinstance(v, bool) and isinstance(v, (int, float))
+            ok = ok and math.isfinite(v) and v > 0
+            need = "a finite number > 0"
             if ok:
                 out[key] = float(v)
         else:
-            ok = not isinstance(v, bool) and isinstance(v, int) and v >= 1
-            need = "an integer >= 1"
+            lo, hi = VAE_BOUNDS.get(key, (1, None))
+            ok = not isinstance(v, bool) and isinstance(v, int) and v >= lo
+            ok = ok and (hi is None or v <= hi)
+            need = f"an integer in [{lo:,}, {hi:,}]" if hi is not None else f"an integer >= {lo}"
         if not ok:
             raise ValueError(f"{where}: key {key!r} must be {need}, got {v!r}")
+    from ppl_ood.models.validate import validate_vae_config
+
+    try:  # the VAE's own bounds (latent_dim), before any module is built
+        validate_vae_config(out["latent_dim"], (32, 64, 128), out["kl_weight"], -3.0)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
     return out
+
+
+def _check_option_values(table: dict, where: str, defaults: dict | None = None) -> None:
+    """Check the values of a ``[families.*]`` or ``[encoders.*]`` table without building anything.
+
+    Every number finite (lists too); the counts of :data:`OPTION_COUNT_BOUNDS` within their
+    bounds; :data:`OPTION_POSITIVE` > 0 and :data:`OPTION_FRACTIONS` in (0, 1); and, with
+    ``defaults`` (the constructor's signature), each value of the type of its default (a number
+    for a number, a name of the enum for an enum).
+    """
+    from enum import Enum
+
+    from ppl_ood.config import choose
+
+    def numbers(v: Any) -> list:
+        if isinstance(v, list | tuple):
+            return [x for item in v for x in numbers(item)]
+        if isinstance(v, dict):
+            return [x for item in v.values() for x in numbers(item)]
+        return [v] if isinstance(v, int | float) and not isinstance(v, bool) else []
+
+    for key, v in table.items():
+        arg = f"{where} {key}"
+        if not all(math.isfinite(x) for x in numbers(v)):
+            raise ValueError(f"{arg}: must be finite, got {v!r}")
+        is_num = isinstance(v, int | float) and not isinstance(v, bool)
+        if key in OPTION_COUNT_BOUNDS:
+            lo, hi = OPTION_COUNT_BOUNDS[key]
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(f"{arg}: must be an integer in [{lo:,}, {hi:,}], got {v!r}")
+        if key in OPTION_POSITIVE and not (is_num and v > 0):
+            raise ValueError(f"{arg}: must be a finite number > 0, got {v!r}")
+        if key in OPTION_FRACTIONS and not (is_num and 0 < v < 1):
+            raise ValueError(f"{arg}: must be a number in (0, 1), got {v!r}")
+        if defaults is None or defaults.get(key) is None:
+            continue
+        d = defaults[key]
+        if isinstance(d, Enum):
+            choose(type(d), v, arg)
+        elif isinstance(d, bool):
+            if not isinstance(v, bool):
+                raise ValueError(f"{arg}: must be true or false, got {v!r}")
+        elif isinstance(d, int | float) and not is_num:
+            raise ValueError(f"{arg}: must be a number, got {v!r}")
+        elif isinstance(d, int) and not isinstance(v, int):
+            raise ValueError(f"{arg}: must be an integer, got {v!r}")
+        elif isinstance(d, str) and not isinstance(v, str):
+            raise ValueError(f"{arg}: must be a string, got {v!r}")
+
+
+def _check_folder_option(value: Any, arg: str) -> None:
+    """An option naming a folder (an encoder's record or cache folder): a folder, or absent."""
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{arg}: must be the path of a folder, got {value!r}")
+    path = Path(value)
+    if path.exists() and not path.is_dir():
+        raise ValueError(
+            f"{arg}: {value} exists and is not a folder; name a folder (it is created) or "
+            "leave the key out"
+        )
 
 
 def validate_parts(cfg: ExperimentConfig, where: str) -> None:
@@ -257,6 +340,9 @@ def validate_parts(cfg: ExperimentConfig, where: str) -> None:
             )
         if "rule" in table:
             RULES.get(table["rule"], f"{where}: [families.{fam}] rule")
+        init = inspect.signature(FAMILIES.get(fam).__init__).parameters
+        defaults = {k: p.default for k, p in init.items() if p.default is not p.empty}
+        _check_option_values(cfg.family_kwargs(fam), f"{where}: [families.{fam}]", defaults)
     for enc in cfg.encoders:
         ENCODERS.get(enc, f"{where}: encoder")
     for enc, table in cfg.encoder_options.items():
@@ -266,10 +352,18 @@ def validate_parts(cfg: ExperimentConfig, where: str) -> None:
             raise ValueError(f"{where}: [encoders.{enc}] families must be a list of names")
         for f in fams:
             FAMILIES.get(f, f"{where}: [encoders.{enc}] families")
-        for key in ("motions", "batch"):
-            v = table.get(key, 0 if key == "motions" else 1)
-            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if key == "motions" else 1):
-                raise ValueError(f"{where}: [encoders.{enc}] {key} must be an integer, got {v!r}")
+        for key, (lo, hi) in ENCODER_SETTING_BOUNDS.items():
+            v = table.get(key, lo)
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(
+                    f"{where}: [encoders.{enc}] {key} must be an integer in [{lo:,}, {hi:,}], "
+                    f"got {v!r}"
+                )
+        cls = ENCODERS.get(enc)
+        _check_option_values(cfg.encoder_kwargs(enc), f"{where}: [encoders.{enc}]")
+        for key in (cls.record_option, cls.cache_option):
+            if key is not None and key in table:
+                _check_folder_option(table[key], f"{where}: [encoders.{enc}] {key}")
         try:
             get_encoder(enc, f"{where}: [encoders.{enc}]", **cfg.encoder_kwargs(enc))
         except (TypeError, ValueError) as e:
@@ -313,7 +407,15 @@ def validate(cfg: ExperimentConfig) -> None:
             raise ValueError(f"{where}: {key} must be >= 1, got {getattr(cfg, key)}")
     if cfg.samples < 2:
         raise ValueError(f"{where}: samples must be >= 2 (a standard deviation needs two)")
+    if not cfg.lr > 0:
+        raise ValueError(f"{where}: lr must be a number in (0, 1], got {cfg.lr}")
     if not 0.0 < cfg.val_fraction < 1.0:
         raise ValueError(f"{where}: val_fraction must be in (0, 1), got {cfg.val_fraction}")
     if min(cfg.test_motions, cfg.train_eval_motions) < 2:
         raise ValueError(f"{where}: test_motions and train_eval_motions must be >= 2")
+    if cfg.latent_images * cfg.latent_samples > MAX_LATENT_POINTS:
+        raise ValueError(
+            f"{where}: latent_images * latent_samples must be at most {MAX_LATENT_POINTS:,} (the "
+            f"latent map's t-SNE holds every pair of points), got {cfg.latent_images} * "
+            f"{cfg.latent_samples}"
+        )

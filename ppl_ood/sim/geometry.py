@@ -21,6 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+MAX_GRID_NODES = 100_000_000
+"""The most nodes of a distance grid (400 MB of float32; a 100 m plan at 2 cm needs about 26
+million, the largest built-in about 9 million)."""
+
 
 @dataclass(frozen=True)
 class Box2D:
@@ -131,6 +135,12 @@ class Obstacles:
         h, t = self.h, self.truncation
         self.nx = int(math.ceil((x1 - x0) / h)) + 1
         self.ny = int(math.ceil((y1 - y0) / h)) + 1
+        if self.nx * self.ny > MAX_GRID_NODES:  # checked before the grid is allocated
+            raise ValueError(
+                f"obstacles: a distance grid of {self.nx} x {self.ny} nodes (spacing {h} m over "
+                f"{x1 - x0:g} m x {y1 - y0:g} m) is more than {MAX_GRID_NODES:,}; use a smaller "
+                "plan or a coarser resolution"
+            )
         grid = np.full((self.ny, self.nx), t, dtype=np.float32)  # (ny, nx), row = y
         nb = len(self.boxes)
         for i in range(len(lo)):

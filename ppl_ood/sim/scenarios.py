@@ -40,8 +40,9 @@ and textures are not), ``clearance``,
 
 Merging: tables merge key by key (recursively); any other value, lists included, replaces the
 inherited one; ``add_walls`` / ``add_objects`` append. The resolved environment is validated
-(unknown keys, types, ranges) and every error names the file and the key. See :data:`ENV_KEYS`,
-:data:`OBJECT_KEYS` and :mod:`ppl_ood.sim.textures` for the keys.
+by :mod:`ppl_ood.sim.checks` (unknown keys, types, ranges, a bound on every size, spawn areas
+and objects inside the walls' closed polygon) and every error names the file and the key. See
+:data:`ENV_KEYS`, :data:`OBJECT_KEYS` and :mod:`ppl_ood.sim.textures` for the keys.
 
 User scenarios: every ``*.toml`` in the directories of the environment variable
 ``PPL_OOD_SCENARIOS`` (``os.pathsep``-separated) and in ``extra_dirs``. A scenario name may be
@@ -52,7 +53,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -60,17 +60,25 @@ from pathlib import Path
 from typing import Any
 
 from ppl_ood.config import unknown_name
-from ppl_ood.sim.car import MIN_OBSTACLE_THICKNESS
-from ppl_ood.sim.textures import MIN_COLORS, TextureKind
+from ppl_ood.sim.checks import (  # noqa: F401  (re-exported: the public names stay here too)
+    DEFAULT_CEILING,
+    ENV_KEYS,
+    OBJECT_KEYS,
+    TEXTURE_DEFAULTS,
+    TEXTURE_KEYS,
+    WALL_KEYS,
+    ScenarioError,
+    validate_env,
+    validate_object,
+    validate_texture,
+)
+from ppl_ood.sim.checks import check_keys as _keys
+from ppl_ood.sim.checks import key_error as _err
 
 BUILTIN_DIR = Path(__file__).resolve().parent / "scenarios"
 ENV_VAR = "PPL_OOD_SCENARIOS"
 CONFIG_VERSION = 1
 """Version of the resolved environment config (bump when its meaning changes)."""
-
-
-class ScenarioError(ValueError):
-    """A scenario file that cannot be read or is invalid; the message names the file and key."""
 
 
 @dataclass(frozen=True)
@@ -149,272 +157,9 @@ def _canon(cfg: dict) -> str:
 
 
 # ----------------------------------------------------------------------------- validation
+# (the checks live in ppl_ood.sim.checks; their names are re-exported here)
 
-ENV_KEYS = {
-    "description": "free text",
-    "wall_height": "height of walls and ceiling (m), default 1.0",
-    "wall_thickness": "default wall thickness (m), default 0.1",
-    "clearance": "free-pose clearance around the footprint (m), default 0.05, at most 0.3",
-    "walls": "list of {points = [[x, y], ...], closed = false, thickness, texture = 'wall'}",
-    "objects": "list of objects (see OBJECT_KEYS)",
-    "textures": "table name -> texture spec; needs 'wall', 'floor'; 'ceiling' optional",
-    "spawn": "list of [x0, y0, x1, y1] rectangles for free poses; default: the walls' bounds",
-    "scale": "plan scale: wall points, object positions and spawn rectangles are multiplied by "
-    "it (sizes, heights and textures are not), default 1.0, in [0.1, 10]",
-}
-"""Keys of a resolved environment."""
 MERGE_KEYS = {"inherit", "add_walls", "add_objects"}
-WALL_KEYS = {"points", "closed", "thickness", "texture"}
-OBJECT_KEYS = {
-    "box": {"size": None, "color": [150, 150, 150], "texture": ""},
-    "cylinder": {"radius": None, "height": None, "color": [150, 150, 150], "texture": ""},
-    "table": {"size": None, "leg": 0.05, "color": [140, 100, 60], "leg_color": [80, 60, 40]},
-    "shelf": {"size": None, "boards": 3, "color": [120, 90, 60]},
-    "cone": {
-        "radius": 0.13,
-        "height": 0.45,
-        "bands": 5,
-        "colors": [[255, 100, 0], [250, 250, 250]],
-    },
-}
-"""Object kinds, their keys and defaults (None = required); all take ``kind`` and ``pose``."""
-DEFAULT_CEILING = {"kind": "plain", "colors": [[225, 225, 220]]}
-"""The ceiling's texture when an environment gives none."""
-TEXTURE_DEFAULTS = {"scale": 1.0, "seed": 0, "cells": 2, "jitter": 0.0, "orientation": "vertical"}
-TEXTURE_KEYS = {"kind", "colors", *TEXTURE_DEFAULTS}
-
-
-def _err(where: str, key: str, msg: str) -> ScenarioError:
-    return ScenarioError(f"{where}: key {key!r}: {msg}")
-
-
-def _num(v: Any, where: str, key: str, lo: float | None = None, hi: float | None = None) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise _err(where, key, f"expected a number, got {v!r}")
-    if not math.isfinite(v):
-        raise _err(where, key, f"expected a finite number, got {v!r}")
-    if (lo is not None and v < lo) or (hi is not None and v > hi):
-        raise _err(where, key, f"value {v!r} is outside [{lo}, {hi}]")
-    return float(v)
-
-
-def _int(v: Any, where: str, key: str, lo: int = 0) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise _err(where, key, f"expected an integer >= {lo}, got {v!r}")
-    return int(v)
-
-
-def _vec(v: Any, n: int | tuple[int, ...], where: str, key: str) -> list[float]:
-    ns = (n,) if isinstance(n, int) else n
-    if not isinstance(v, list) or len(v) not in ns:
-        raise _err(where, key, f"expected a list of {' or '.join(map(str, ns))} numbers, got {v!r}")
-    return [_num(x, where, f"{key}[{i}]") for i, x in enumerate(v)]
-
-
-def _color(v: Any, where: str, key: str) -> list[int]:
-    c = _vec(v, 3, where, key)
-    if any(x < 0 or x > 255 for x in c):
-        raise _err(where, key, f"RGB components must be in 0..255, got {v!r}")
-    return [int(round(x)) for x in c]
-
-
-def _keys(d: Any, allowed: set[str], where: str, key: str) -> dict:
-    if not isinstance(d, dict):
-        raise _err(where, key, f"expected a table, got {d!r}")
-    bad = sorted(set(d) - allowed)
-    if bad:
-        raise _err(
-            where,
-            f"{key}.{bad[0]}" if key else bad[0],
-            f"unknown key; valid keys are: {', '.join(sorted(allowed))}",
-        )
-    return d
-
-
-def validate_texture(t: Any, where: str, key: str) -> dict:
-    """Validate a texture spec and fill its defaults (:data:`TEXTURE_DEFAULTS`).
-
-    Args:
-        t: The spec's table (``kind``, ``colors`` and optional keys).
-        where: The file (for messages).
-        key: The spec's key path (for messages), e.g. ``"env.train.textures.wall"``.
-
-    Returns:
-        The resolved spec (a new dict).
-
-    Raises:
-        ScenarioError: Naming the file and the offending key.
-    """
-    _keys(t, TEXTURE_KEYS, where, key)
-    if "kind" not in t:
-        raise _err(
-            where, f"{key}.kind", "missing; one of " + ", ".join(k.value for k in TextureKind)
-        )
-    try:
-        kind = TextureKind(t["kind"])
-    except ValueError:
-        raise _err(
-            where,
-            f"{key}.kind",
-            f"unknown kind {t['kind']!r}; valid kinds are: "
-            + ", ".join(k.value for k in TextureKind),
-        ) from None
-    if not isinstance(t.get("colors"), list):
-        raise _err(where, f"{key}.colors", "missing or not a list of RGB triples")
-    colors = [_color(c, where, f"{key}.colors[{i}]") for i, c in enumerate(t["colors"])]
-    if len(colors) < MIN_COLORS[kind]:
-        raise _err(
-            where, f"{key}.colors", f"kind {kind.value!r} needs >= {MIN_COLORS[kind]} colours"
-        )
-    out = {**TEXTURE_DEFAULTS, **t, "kind": kind.value, "colors": colors}
-    out["scale"] = _num(out["scale"], where, f"{key}.scale", 0.05, 100.0)
-    out["seed"] = _int(out["seed"], where, f"{key}.seed")
-    out["cells"] = _int(out["cells"], where, f"{key}.cells", 1)
-    out["jitter"] = _num(out["jitter"], where, f"{key}.jitter", 0.0, 1.0)
-    if out["orientation"] not in ("vertical", "horizontal"):
-        raise _err(where, f"{key}.orientation", "must be 'vertical' or 'horizontal'")
-    return out
-
-
-def _validate_object(o: Any, where: str, key: str, textures: dict) -> dict:
-    if not isinstance(o, dict) or "kind" not in o:
-        raise _err(where, key, f"expected a table with a 'kind' ({', '.join(OBJECT_KEYS)})")
-    kind = o["kind"]
-    if kind not in OBJECT_KEYS:
-        raise _err(where, f"{key}.kind", f"unknown kind {kind!r}; valid: {', '.join(OBJECT_KEYS)}")
-    spec = OBJECT_KEYS[kind]
-    _keys(o, {"kind", "pose", *spec}, where, key)
-    if "pose" not in o:
-        raise _err(where, f"{key}.pose", "missing; give [x, y] or [x, y, yaw_degrees]")
-    pose = _vec(o["pose"], (2, 3), where, f"{key}.pose")
-    out: dict = {"kind": kind, "pose": pose + [0.0] * (3 - len(pose))}
-    tmin = MIN_OBSTACLE_THICKNESS
-    for k, default in spec.items():
-        if k not in o and default is None:
-            raise _err(where, f"{key}.{k}", f"missing (required for kind {kind!r})")
-        v = copy.deepcopy(o.get(k, default))
-        kk = f"{key}.{k}"
-        if k == "size":
-            v = _vec(v, 3, where, kk)
-            if min(v) < tmin:
-                raise _err(where, kk, f"every extent must be >= {tmin} m, got {v}")
-        elif k in ("radius",):
-            v = _num(v, where, kk, tmin / 2, 10.0)
-        elif k in ("height", "leg"):
-            v = _num(v, where, kk, tmin, 10.0)
-        elif k in ("color", "leg_color"):
-            v = _color(v, where, kk)
-        elif k == "colors":
-            if not isinstance(v, list) or len(v) < 2:
-                raise _err(where, kk, "expected a list of >= 2 RGB triples")
-            v = [_color(c, where, f"{kk}[{i}]") for i, c in enumerate(v)]
-        elif k in ("boards", "bands"):
-            v = _int(v, where, kk, 1)
-        elif k == "texture":
-            if v and v not in textures:
-                raise _err(where, kk, f"unknown texture {v!r}; defined: {', '.join(textures)}")
-        out[k] = v
-    if kind == "table" and out["leg"] * 2 > min(out["size"][:2]):
-        raise _err(where, f"{key}.leg", "legs wider than half the table")
-    return out
-
-
-def validate_env(cfg: Any, where: str, key: str) -> dict:
-    """Validate a merged environment table and fill defaults.
-
-    Args:
-        cfg: The merged table.
-        where: The file (for messages).
-        key: The table's key path (for messages), e.g. ``"env.train"``.
-
-    Returns:
-        The resolved config (a new dict).
-
-    Raises:
-        ScenarioError: Naming the file and the offending key.
-    """
-    _keys(cfg, set(ENV_KEYS), where, key)
-    out: dict = {"description": str(cfg.get("description", ""))}
-    out["wall_height"] = _num(cfg.get("wall_height", 1.0), where, f"{key}.wall_height", 0.3, 10)
-    wt = _num(
-        cfg.get("wall_thickness", 0.1), where, f"{key}.wall_thickness", MIN_OBSTACLE_THICKNESS, 5
-    )
-    out["wall_thickness"] = wt
-    out["clearance"] = _num(cfg.get("clearance", 0.05), where, f"{key}.clearance", 0.0, 0.3)
-    # The plan scale is applied here and not stored: the resolved config holds metres, so
-    # validating a resolved config again (EnvSpec.from_dict) does not scale it twice.
-    sc = _num(cfg.get("scale", 1.0), where, f"{key}.scale", 0.1, 10.0)
-    tex = cfg.get("textures", {})
-    if not isinstance(tex, dict):
-        raise _err(where, f"{key}.textures", f"expected a table of texture specs, got {tex!r}")
-    if "ceiling" not in tex:
-        tex = {**tex, "ceiling": copy.deepcopy(DEFAULT_CEILING)}
-    for need in ("wall", "floor"):
-        if need not in tex:
-            raise _err(where, f"{key}.textures.{need}", "missing texture spec")
-    out["textures"] = {n: validate_texture(t, where, f"{key}.textures.{n}") for n, t in tex.items()}
-    walls = cfg.get("walls", [])
-    if not isinstance(walls, list) or not walls:
-        raise _err(where, f"{key}.walls", "expected a non-empty list of wall tables")
-    out["walls"] = []
-    for i, w in enumerate(walls):
-        kw = f"{key}.walls[{i}]"
-        _keys(w, WALL_KEYS, where, kw)
-        pts = w.get("points")
-        if not isinstance(pts, list) or len(pts) < 2:
-            raise _err(where, f"{kw}.points", "expected a list of >= 2 [x, y] points")
-        pts = [[sc * v for v in _vec(p, 2, where, f"{kw}.points[{j}]")] for j, p in enumerate(pts)]
-        closed = w.get("closed", False)
-        if not isinstance(closed, bool):
-            raise _err(where, f"{kw}.closed", f"expected true or false, got {closed!r}")
-        th = _num(w.get("thickness", wt), where, f"{kw}.thickness", MIN_OBSTACLE_THICKNESS, 5)
-        tx = w.get("texture", "wall")
-        if tx not in out["textures"]:
-            raise _err(
-                where,
-                f"{kw}.texture",
-                f"unknown texture {tx!r}; defined: " + ", ".join(out["textures"]),
-            )
-        out["walls"].append({"points": pts, "closed": closed, "thickness": th, "texture": tx})
-    objs = cfg.get("objects", [])
-    if not isinstance(objs, list):
-        raise _err(where, f"{key}.objects", "expected a list of object tables")
-    out["objects"] = [
-        _validate_object(o, where, f"{key}.objects[{i}]", out["textures"])
-        for i, o in enumerate(objs)
-    ]
-    for o in out["objects"]:
-        o["pose"] = [sc * o["pose"][0], sc * o["pose"][1], o["pose"][2]]
-    xs = [p[0] for w in out["walls"] for p in w["points"]]
-    ys = [p[1] for w in out["walls"] for p in w["points"]]
-    box = [min(xs), min(ys), max(xs), max(ys)]  # what the walls enclose at most
-    for i, o in enumerate(out["objects"]):
-        x, y = o["pose"][:2]
-        if not (box[0] <= x <= box[2] and box[1] <= y <= box[3]):
-            raise _err(
-                where, f"{key}.objects[{i}].pose",
-                f"({x}, {y}) lies outside the walls (x in [{box[0]}, {box[2]}], y in "
-                f"[{box[1]}, {box[3]}]); the camera would never see it",
-            )  # fmt: skip
-    spawn = cfg.get("spawn")
-    if spawn is not None:
-        if not isinstance(spawn, list) or not spawn:
-            raise _err(where, f"{key}.spawn", "expected a non-empty list of [x0, y0, x1, y1]")
-        out["spawn"] = []
-        for i, r in enumerate(spawn):
-            r = [sc * v for v in _vec(r, 4, where, f"{key}.spawn[{i}]")]
-            if r[2] <= r[0] or r[3] <= r[1]:
-                raise _err(where, f"{key}.spawn[{i}]", f"need x0 < x1 and y0 < y1, got {r}")
-            if r[0] < box[0] or r[1] < box[1] or r[2] > box[2] or r[3] > box[3]:
-                raise _err(
-                    where, f"{key}.spawn[{i}]",
-                    f"{r} reaches outside the walls ({box}); the car would start outside "
-                    "the room",
-                )  # fmt: skip
-            out["spawn"].append(r)
-    else:
-        out["spawn"] = [box]
-    return out
 
 
 # ----------------------------------------------------------------------------- merging, files

@@ -11,7 +11,8 @@ Texture spec keys (validated in :mod:`ppl_ood.sim.scenarios`):
     colors: list of RGB triples (0-255); the pattern's colours in order.
     scale: metres per repeat on walls/floors (used by the meshes, not here).
     seed: integer seed for jitter and noise.
-    cells: cells per repeat (checks per side, stripes, brick rows, tiles per side, noise grid).
+    cells: cells per repeat (checks per side, stripes, brick rows, tiles per side, noise grid),
+        1 to :data:`MAX_CELLS`.
     jitter: per-cell brightness variation in [0, 1] (0 = none).
     orientation: ``"vertical"`` or ``"horizontal"`` (stripes only).
 """
@@ -27,6 +28,10 @@ import numpy as np
 
 TEXTURE_PX = 64
 """Side of a texture image in pixels (one repeat)."""
+
+MAX_CELLS = TEXTURE_PX
+"""The most ``cells`` per repeat: a cell narrower than one texel cannot be drawn (and the
+checkers' ``cells * cells`` shades would otherwise be allocated for any number asked)."""
 
 
 class TextureKind(str, Enum):
@@ -110,6 +115,8 @@ def make_texture(spec: dict, px: int = TEXTURE_PX) -> np.ndarray:
     colors = np.asarray(spec["colors"], dtype=np.float64)  # (C, 3)
     rng = np.random.default_rng(int(spec.get("seed", 0)))
     cells = int(spec.get("cells", 2))
+    if not 1 <= cells <= MAX_CELLS:  # validated specs always pass; checked before allocating
+        raise ValueError(f"cells: must be in [1, {MAX_CELLS}], got {cells}")
     jitter = float(spec.get("jitter", 0.0))
     u = (np.arange(px) + 0.5) / px  # (px,) texel centres in [0, 1)
     uu, vv = np.meshgrid(u, u)  # (px, px): column coordinate, row coordinate
