@@ -74,6 +74,26 @@ def test_a_file_beyond_the_memory_limit_names_the_bytes_the_limit_and_how_to_rai
     assert len(read_motions(made["data"])) == 40
 
 
+def test_files_that_fit_one_by_one_are_checked_together(made, monkeypatch, tmp_path):
+    """The limit held per file: several files that each fit could still exceed it together."""
+    from ppl_ood.data.loader import load_motions
+
+    copy = tmp_path / "copy.h5"
+    shutil.copy(made["data"], copy)
+    monkeypatch.setenv(MAX_BYTES_ENV, "400000")  # one file (280,640 bytes) fits, two do not
+    assert len(load_motions([made["data"]])) == 40
+    with pytest.raises(DataFileError, match="together their 2 files need"):
+        load_motions([made["data"], copy])
+
+
+def test_a_bootstrap_of_a_million_members_is_refused_before_any_is_built():
+    """`num_members` had no upper bound: a resealed checkpoint could ask for 10^6 networks."""
+    from ppl_ood.models.families.bootstrap import BootstrapFamily
+
+    with pytest.raises(ValueError, match="num_members"):
+        BootstrapFamily(num_members=10**6)
+
+
 def test_datasets_of_different_lengths_are_refused(made, tmp_path):
     """A file whose datasets disagree in their leading length is refused before reading."""
     bad = tmp_path / "bad.h5"

@@ -27,6 +27,7 @@ from ppl_ood.models.families.base import WEIGHT_SITE, PredictorFamily
 from ppl_ood.models.families.deterministic import DeterministicFamily
 from ppl_ood.models.families.distributions import PointMass
 from ppl_ood.models.pyro_params import bind_param
+from ppl_ood.models.validate import MAX_MEMBERS, check_count
 
 
 class BootstrapFamily(PredictorFamily):
@@ -56,6 +57,7 @@ class BootstrapFamily(PredictorFamily):
     ) -> None:
         if isinstance(num_members, bool) or not isinstance(num_members, int) or num_members < 1:
             raise ValueError(f"num_members: must be a positive integer, got {num_members!r}")
+        check_count(num_members, "num_members", 1, MAX_MEMBERS)  # before any member is built
         super().__init__(net_config, prior_scale, seed, pyro_name)
         self.num_members = num_members
         self.resample = bool(resample)

@@ -13,7 +13,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ppl_ood.data.storage import DataFileError, check_values, read_motions
+from ppl_ood.data.storage import (
+    ROW_BYTES,
+    DataFileError,
+    check_memory,
+    check_values,
+    num_motions,
+    read_motions,
+)
 from ppl_ood.sim.car import HORIZON, IMAGE_SHAPE
 
 
@@ -186,7 +193,11 @@ def load_motions(paths: str | Path | Sequence[str | Path]) -> Motions:
         DataFileError: If a file is truncated or corrupt, has another ``schema_version``, or
             breaks the data contract (the message names the file and the fix).
     """
-    parts = [read_motions(p) for p in _as_paths(paths)]
+    files = _as_paths(paths)
+    # each file fits on its own (read_motions checks it); together they must too
+    total = sum(num_motions(p) for p in files) * ROW_BYTES
+    check_memory(total, ", ".join(map(str, files)), f"together their {len(files)} files")
+    parts = [read_motions(p) for p in files]
     if not parts:  # pragma: no cover - _as_paths guarantees one
         raise DataFileError("no motions")
     return Motions.from_arrays(
