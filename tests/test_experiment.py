@@ -362,12 +362,12 @@ def test_a_finished_run_is_extended_by_smc_rows_sharing_one_sampler_run(
     folder = tmp_path / "run"
     shutil.copytree(out, folder)
     before = _mtimes(folder)
-    smc = {"families": ["deterministic", "bbb"], "motions": 12, "mode_steps": 5,
-           "num_particles": 8}  # fmt: skip
+    smc = {"families": ["deterministic", "bbb"], "motions": 6, "mode_steps": 3,
+           "num_particles": 4}  # fmt: skip
     extended = load_experiment(
         TINY_EXPERIMENT, "quick", {**TINY, "encoders": {**TINY["encoders"], "smc": smc}}
     )
-    monkeypatch.setattr(evaluate, "MIN_SUBSET_TABLE", 10)  # a table even for 12 motions
+    monkeypatch.setattr(evaluate, "MIN_SUBSET_TABLE", 5)  # a table even for 6 motions
     report = reproduce(extended, folder, workers=1, progress=False)
     after = _mtimes(folder)
     assert all(after[p] == t for p, t in before.items())  # nothing recomputed
@@ -381,16 +381,16 @@ def test_a_finished_run_is_extended_by_smc_rows_sharing_one_sampler_run(
     assert len(cache) == len(extended.eval_sets)  # one SMC run per set, read by both families
     det = read_result(run.prediction(0, "test_cones", rows[0]))
     bbb = read_result(run.prediction(0, "test_cones", rows[1]))
-    assert len(det["index"]) == 12 and np.array_equal(det["log_evidence"], bbb["log_evidence"])
+    assert len(det["index"]) == 6 and np.array_equal(det["log_evidence"], bbb["log_evidence"])
     (st,) = report["sets"]["test_cones"]["subset_tables"]
-    assert st["motions"] == 12 and st["encoders"] == ["smc"]
+    assert st["motions"] == 6 and st["encoders"] == ["smc"]
     assert {"deterministic+vae", "deterministic+vae-smc", "bbb+vae-smc"} <= set(st["curves"])
     # the NLL rule on SMC's own -log p(x*), beside the IWAE NLL
     assert {"nll", "nll-smc"} <= set(st["curves"]) and "auroc_2s" in st["scores"]["nll-smc"][0]
     line = report["sets"]["test_cones"]["subsets"]["bbb+vae-smc"]["seed_0"]
     assert line["nll_median"] > 0 and "iwae_nll_median" in line
     table = (folder / "table.md").read_text()
-    assert "the first 12 motions, with SMC" in table and "BBB + VAE (SMC)" in table
+    assert "the first 6 motions, with SMC" in table and "BBB + VAE (SMC)" in table
 
 
 def test_the_device_check_compares_the_in_distribution_scores(tiny_run):

@@ -113,7 +113,9 @@ def data(make_motions):
     return make_motions(64)
 
 
-@pytest.mark.parametrize("family", ["bbb", "bootstrap"])
+@pytest.mark.parametrize(
+    "family", [pytest.param("bbb", marks=pytest.mark.slow), "bootstrap"]  # bbb: 34 s, slow
+)
 def test_training_killed_anywhere_then_resumed_gives_the_same_tensors(data, tmp_path, family):
     def argv(out, *extra):
         a = ["train", "predictor", "--family", family, "--data", data, "--epochs", EPOCHS,

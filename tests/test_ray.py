@@ -68,6 +68,7 @@ def _metrics(out: Path) -> str:
                       sort_keys=True)  # fmt: skip
 
 
+@pytest.mark.slow  # 150 s on 2 cores; the cluster's generate and kill tests stay in CI
 def test_a_tiny_reproduce_on_the_cluster_gives_the_metrics_of_a_local_run(cluster, tmp_path):
     from ppl_ood.experiment import load_experiment, reproduce
     from ppl_ood.experiment.run import Run

@@ -31,7 +31,17 @@ def test_every_script_is_listed():
     )
 
 
-@pytest.mark.parametrize("name", sorted(TINY_ARGS))
+#: Scripts whose tiny run is slow and whose code another CI test already runs (bench_models'
+#: parts are the families' and encoders' own tests; compare_vae is tests/test_compare_vae.py):
+#: kept out of CI to hold the suite within 6 minutes on 2 cores (`pytest -m slow` runs them).
+SLOW_SCRIPTS = {"bench_models.py", "compare_vae.py"}
+
+
+@pytest.mark.parametrize(
+    "name",
+    [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_SCRIPTS else n
+     for n in sorted(TINY_ARGS)],
+)
 def test_script_runs_tiny(name, tmp_path):
     cmd = [sys.executable, str(SCRIPTS / name), *TINY_ARGS[name], "--out", str(tmp_path / "o.json")]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
