@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ppl_ood.models.validate import HORIZON, IMAGE_CHW
+from ppl_ood.models.validate import HORIZON, IMAGE_CHW, MAX_PARAMETERS
 
 # Layers whose *input* may be dropped by concrete dropout (name -> input width attribute).
 DROPOUT_LAYERS: tuple[str, ...] = ("fc", "init", "head1", "head2")
@@ -69,6 +69,20 @@ class CollisionPredictor(nn.Module):
                 raise ValueError(f"{key}: must be an integer in [1, {MAX_WIDTH}], got {v!r}")
         if len(channels) != 4:
             raise ValueError(f"channels: expected four filter counts, got {channels!r}")
+        if len(image_shape) != 3 or any(
+            isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_WIDTH
+            for v in image_shape
+        ):
+            raise ValueError(
+                f"image_shape: expected (C, H, W) in [1, {MAX_WIDTH}], got {image_shape!r}"
+            )
+        n = self.parameter_count(tuple(channels), feature_dim, embed_dim, hidden_dim, head_dim,
+                                 tuple(image_shape))  # fmt: skip
+        if n > MAX_PARAMETERS:  # each width may be fine and the network still gigabytes
+            raise ValueError(
+                f"channels, feature_dim, hidden_dim: these widths make a predictor of {n:,} "
+                f"parameters, more than the {MAX_PARAMETERS:,} allowed; use narrower layers"
+            )
         self.channels = tuple(int(c) for c in channels)
         self.feature_dim, self.embed_dim = int(feature_dim), int(embed_dim)
         self.hidden_dim, self.head_dim = int(hidden_dim), int(head_dim)
@@ -90,6 +104,26 @@ class CollisionPredictor(nn.Module):
         self.head1 = nn.Linear(self.hidden_dim, self.head_dim)
         self.head2 = nn.Linear(self.head_dim, self.head_dim)
         self.out = nn.Linear(self.head_dim, 1)
+
+    @classmethod
+    def parameter_count(
+        cls,
+        channels: tuple[int, int, int, int],
+        feature_dim: int,
+        embed_dim: int,
+        hidden_dim: int,
+        head_dim: int,
+        image_shape: tuple[int, int, int] = IMAGE_CHW,
+    ) -> int:
+        """The number of parameters of a predictor of these widths (computed, nothing built)."""
+        c_in, (c1, c2, c3, c4) = image_shape[0], channels
+        h, w = cls.conv_output_hw(image_shape[1:])
+        convs = c_in * c1 * 64 + c1 + c1 * c2 * 16 + c2 + c2 * c3 * 9 + c3 + c3 * c4 * 9 + c4
+        fc = max(h, 0) * max(w, 0) * c4 * feature_dim + feature_dim
+        init = feature_dim * 2 * hidden_dim + 2 * hidden_dim
+        lstm = 4 * hidden_dim * (embed_dim + hidden_dim + 1)
+        heads = hidden_dim * head_dim + head_dim + head_dim * head_dim + head_dim + head_dim + 1
+        return convs + fc + init + 2 * embed_dim + lstm + heads
 
     @staticmethod
     def conv_output_hw(hw: tuple[int, int]) -> tuple[int, int]:

@@ -94,6 +94,20 @@ def test_a_bootstrap_of_a_million_members_is_refused_before_any_is_built():
         BootstrapFamily(num_members=10**6)
 
 
+def test_a_predictor_of_gigabytes_is_refused_before_any_weight_is_built():
+    """Every width within MAX_WIDTH still let a resealed config ask for 2.3e9 parameters."""
+    from ppl_ood.models.predictor import CollisionPredictor
+
+    with pytest.raises(ValueError, match="2,287,643,985 parameters, more than the 50,000,000"):
+        CollisionPredictor(channels=(8192, 8192, 8192, 8192))
+    with pytest.raises(ValueError, match="image_shape"):
+        CollisionPredictor(image_shape=(3, 10**9, 64))
+    net = CollisionPredictor()  # the paper's widths: the count is exact
+    assert CollisionPredictor.parameter_count((32, 64, 64, 64), 256, 16, 128, 16) == sum(
+        p.numel() for p in net.parameters()
+    )
+
+
 def test_datasets_of_different_lengths_are_refused(made, tmp_path):
     """A file whose datasets disagree in their leading length is refused before reading."""
     bad = tmp_path / "bad.h5"
