@@ -452,7 +452,7 @@ def resume_states(out: str | Path) -> list[Path]:
     return found
 
 
-def _drop_resume_states(out: Path) -> None:
+def drop_resume_states(out: Path) -> None:
     """Remove every resume state of ``out`` (the top one and the ensemble members' folders)."""
     import shutil
 
@@ -564,11 +564,11 @@ def check_resume(
     if resume:
         problem = _resume_problem(out, request, kind, force)
         if problem and restart:
-            _drop_resume_states(out)
+            drop_resume_states(out)
         elif problem:
             raise ValueError(problem)
     else:
-        _drop_resume_states(out)
+        drop_resume_states(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / REQUEST_FILE, request, seal=True)
 

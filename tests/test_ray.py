@@ -162,6 +162,14 @@ def test_train_and_predict_commands_on_the_cluster_match_the_local_ones(cluster,
     from ppl_ood.models.io import load_family
 
     load_family(on_ray / "bbb")
+    # a fresh training drops the old run's resume states here too, not only in the worker's copy
+    stale = on_ray / "bbb" / "members" / "member_000"
+    stale.mkdir(parents=True)
+    (stale / "meta.json").write_text("{}")
+    assert main(["train", "predictor", "--family", "bbb", "--data", str(data), "--epochs", "1",
+                 "--batch-size", "8", "--no-progress", "--overwrite", "--out",
+                 str(on_ray / "bbb"), *engines["ray"]]) == 0  # fmt: skip
+    assert not (on_ray / "bbb" / "members").exists()
 
 
 def test_a_task_that_fails_on_the_cluster_keeps_what_it_wrote(cluster, tmp_path):

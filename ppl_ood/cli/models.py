@@ -187,7 +187,7 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
     from ppl_ood.lock import output_lock
     from ppl_ood.parallel import run_tasks
     from ppl_ood.ray_engine import ray_gpus
-    from ppl_ood.workflow import build_model, train_job
+    from ppl_ood.workflow import build_model, drop_resume_states, train_job
 
     for opt in ("epochs", "workers", "batch_size"):
         positive(getattr(args, opt), "--" + opt.replace("_", "-"))
@@ -211,6 +211,8 @@ def _train(args: argparse.Namespace, name: str, options: dict) -> int:
     with output_lock(args.out, "--out", "ppl-ood train"):  # checked and written by one writer
         check_checkpoint_out(args.out, what, args.overwrite, args.resume)  # again, now locked
         if backend == "ray":  # the whole training as one task of the cluster
+            if not args.resume:  # the worker drops its copy; the write-back removes nothing here
+                drop_resume_states(Path(args.out))
             gpus = ray_gpus(args.device, address)
             rec = run_tasks(train_job, [job], desc="train", progress=False, backend="ray",
                             address=address, num_gpus=gpus)[0]  # fmt: skip
