@@ -190,6 +190,23 @@ def test_a_prediction_of_another_seed_is_refused(small_run, tmp_path):
 
 
 # ----------------------------------------------------------------------------- SMC cache
+def test_an_edited_timings_json_is_not_used(tmp_path):
+    """timings.json was read unsealed: an edit put any wall time into the report."""
+    from ppl_ood.experiment.layout import RunLayout
+
+    run = RunLayout(tmp_path, "textures", ("train_a",))
+    run.record_time("train", 10.0)
+    run.record_time("train", 5.0)
+    assert run.timings() == {"train": 15.0}
+    path = tmp_path / "timings.json"
+    path.write_text(path.read_text().replace("15.0", "1e9"))
+    with pytest.warns(UserWarning, match="timings.json: does not match its content_sha256"):
+        assert run.timings() == {}
+    with pytest.warns(UserWarning):
+        run.record_time("report", 2.0)  # counted again from this run, sealed again
+    assert run.timings() == {"report": 2.0}
+
+
 @pytest.fixture(scope="module")
 def smc_setup():
     from ppl_ood.models.vae import VAE

@@ -152,16 +152,33 @@ class RunLayout:
 
     # ------------------------------------------------------------------ bookkeeping
     def record_time(self, stage: str, seconds: float) -> None:
-        """Add ``seconds`` to ``stage`` in ``timings.json`` (summed over resumed runs)."""
-        path = self.root / "timings.json"
-        t = json.loads(path.read_text()) if path.is_file() else {}
+        """Add ``seconds`` to ``stage`` in ``timings.json`` (summed over resumed runs; sealed)."""
+        t = self.timings()
         t[stage] = t.get(stage, 0.0) + seconds
-        write_json_atomic(path, t)
+        write_json_atomic(self.root / "timings.json", t, seal=True)
 
     def timings(self) -> dict:
-        """Wall seconds spent per stage so far, summed over resumed runs."""
+        """Wall seconds spent per stage so far, summed over resumed runs.
+
+        A ``timings.json`` that fails its seal (edited, damaged, or older than the seal) is not
+        used: a warning names it, and the times are counted again from this run.
+        """
+        import warnings
+
+        from ppl_ood.atomic import read_sealed_json
+
         path = self.root / "timings.json"
-        return json.loads(path.read_text()) if path.is_file() else {}
+        if not path.is_file():
+            return {}
+        t, problem = read_sealed_json(path)
+        ok = t is not None and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in t.values()
+        )
+        if not ok:
+            warnings.warn(f"{path}: {problem or 'not a table of seconds'}; its wall times are "
+                          "not used (counted again from this run)", stacklevel=2)  # fmt: skip
+            return {}
+        return t
 
     @property
     def config_file(self) -> Path:
