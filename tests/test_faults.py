@@ -313,7 +313,9 @@ def test_two_generates_at_once_never_mix_their_shards(tmp_path):
     codes = sorted(rc for rc, _ in results)
     assert codes == [0, 2], results  # one wins, the other is refused (locked, or the file exists)
     loser = next(err for rc, err in results if rc == 2)
-    assert "is being written by pid" in loser or "pass --overwrite" in loser
+    # locked (its owner named, or caught before the owner wrote its name), or the file exists
+    assert any(m in loser for m in ("is being written by pid", "names no owner yet",
+                                    "pass --overwrite")), loser  # fmt: skip
     winner = 1 + [rc for rc, _ in results].index(0)
     m = read_motions(out / "textures" / "train_a.h5")
     assert m.attrs["seed"] == winner
