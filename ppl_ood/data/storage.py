@@ -441,18 +441,35 @@ def open_motions(path: str | Path) -> h5py.File:
     return f
 
 
+def link_kind(f: h5py.File, name: str) -> str | None:
+    """What the root member ``name`` links to, read without following it (None: held here).
+
+    ``"an external link to FILE:PATH"``, ``"a soft link to PATH"``; every HDF5 file this
+    project reads (motions, results) holds its data itself, so any link is refused.
+    """
+    link = f.get(name, getlink=True)
+    if isinstance(link, h5py.HardLink):
+        return None
+    if isinstance(link, h5py.ExternalLink):
+        return f"an external link to {link.filename}:{link.path}"
+    if isinstance(link, h5py.SoftLink):
+        return f"a soft link to {link.path}"
+    return f"a link of another kind ({type(link).__name__})"  # pragma: no cover
+
+
+def storage_kind(d: h5py.Dataset) -> str | None:
+    """How dataset ``d`` is stored when not in the file itself (None: it is)."""
+    if d.is_virtual:
+        return "a virtual dataset"
+    return "stored in external file(s)" if d.external else None
+
+
 def _check_links(f: h5py.File, path: Path) -> None:
     """Refuse soft and external links at the root (read without following them)."""
     for name in f:  # iterating the names follows no link
-        link = f.get(name, getlink=True)
-        if isinstance(link, h5py.HardLink):
+        kind = link_kind(f, name)
+        if kind is None:
             continue
-        if isinstance(link, h5py.ExternalLink):
-            kind = f"an external link to {link.filename}:{link.path}"
-        elif isinstance(link, h5py.SoftLink):
-            kind = f"a soft link to {link.path}"
-        else:  # pragma: no cover - h5py knows no other kind
-            kind = f"a link of another kind ({type(link).__name__})"
         raise DataFileError(
             f"{path}: {name!r} is {kind}; a motions file holds its data itself and ppl-ood "
             f"follows no link; {REGENERATE}"
@@ -465,8 +482,8 @@ def _check_storage(f: h5py.File, path: Path, n: int) -> None:
         if name not in f:
             continue
         d = f[name]
-        if d.is_virtual or d.external:
-            kind = "a virtual dataset" if d.is_virtual else "stored in external file(s)"
+        kind = storage_kind(d)
+        if kind is not None:
             raise DataFileError(
                 f"{path}: dataset {name!r} is {kind}; a motions file holds its data itself and "
                 f"ppl-ood reads no other file; {REGENERATE}"

@@ -36,6 +36,7 @@ import numpy as np
 from ppl_ood.atomic import atomic_path
 from ppl_ood.checkpoint import checkpoint_sha256
 from ppl_ood.config import SEAL, arrays_sha256
+from ppl_ood.data.storage import link_kind, storage_kind
 from ppl_ood.workflow import train_key
 
 
@@ -77,11 +78,11 @@ def _load(path: str | Path) -> tuple[dict[str, np.ndarray] | None, float, str | 
     try:
         with h5py.File(path, "r") as f:
             for k in f.keys():
-                link = f.get(k, getlink=True)
-                if not isinstance(link, h5py.HardLink):
-                    return None, 0.0, f"member {k!r} is a link ({type(link).__name__})"
+                kind = link_kind(f, k)
+                if kind is not None:
+                    return None, 0.0, f"member {k!r} is {kind}"
                 obj = f[k]
-                if not isinstance(obj, h5py.Dataset) or obj.external:
+                if not isinstance(obj, h5py.Dataset) or storage_kind(obj) is not None:
                     return None, 0.0, f"member {k!r} is not a dataset stored in the file"
             seal = f.attrs.get(SEAL)
             if seal is None:
