@@ -242,10 +242,13 @@ def resolve_vae(table: dict, where: str) -> dict[str, Any]:
             need = f"an integer in [{lo:,}, {hi:,}]" if hi is not None else f"an integer >= {lo}"
         if not ok:
             raise ValueError(f"{where}: key {key!r} must be {need}, got {v!r}")
+    from ppl_ood.models.vae import VAE
     from ppl_ood.models.validate import validate_vae_config
 
+    init = inspect.signature(VAE.__init__).parameters  # the sizes a [vae] table does not set
     try:  # the VAE's own bounds (latent_dim), before any module is built
-        validate_vae_config(out["latent_dim"], (32, 64, 128), out["kl_weight"], -3.0)
+        validate_vae_config(out["latent_dim"], init["channels"].default, out["kl_weight"],
+                            init["init_log_scale"].default)  # fmt: skip
     except ValueError as e:
         raise ValueError(f"{where}: {e}") from None
     return out
