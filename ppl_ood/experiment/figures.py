@@ -216,7 +216,7 @@ def write_figures(run: Run, sets: dict, latent_map: Any = None) -> dict[str, str
     """Write every figure the run's files allow; return figure name -> path.
 
     ``latent_map``: a :class:`~ppl_ood.parallel.Background` job of :func:`latent_map_file`
-    already under way (else the latent map is computed here).
+    already under way, None to compute the latent map here, or False to leave it out.
     """
     from ppl_ood.experiment.tasks import read_result
     from ppl_ood.figures import (
@@ -274,9 +274,10 @@ def write_figures(run: Run, sets: dict, latent_map: Any = None) -> dict[str, str
         if (run.checkpoint(0, run.drive_row()) / "meta.json").is_file():
             for name, fig in _teaching(run, vae).items():
                 save(name, fig)
-        path = latent_map.result() if latent_map is not None else latent_map_file(run)
-        if path is not None:
-            written["latent_map"] = path
+        if latent_map is not False:
+            path = latent_map.result() if latent_map is not None else latent_map_file(run)
+            if path is not None:
+                written["latent_map"] = path
     if run.cfg.drive_envs and all(run.drive_file(e).is_file() for e in run.cfg.drive_envs):
         save("drives", _drives(run))
     return written

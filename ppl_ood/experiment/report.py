@@ -255,18 +255,22 @@ def _training_lines(training: dict[str, dict]) -> str:
     )
 
 
-def write_report(run: Run) -> dict:
-    """Evaluate the run and write ``metrics.json``, ``metrics.csv``, ``table.md`` and figures."""
+def write_report(run: Run, latent_map: bool = True) -> dict:
+    """Evaluate the run and write ``metrics.json``, ``metrics.csv``, ``table.md`` and figures.
+
+    ``latent_map``: also the latent map (its t-SNE is the report's longest figure, about 1 min;
+    the swap study's pairings, whose VAEs have their own run's map, leave it out).
+    """
     from ppl_ood.atomic import write_json_atomic, write_text_atomic
     from ppl_ood.experiment.figures import latent_map_file, write_figures
     from ppl_ood.parallel import Background
 
     t0 = time.perf_counter()
     # The latent map's t-SNE (about 1 min) needs no evaluation: it runs on the other core.
-    with Background(latent_map_file, run, enabled=run.workers > 1) as latent_map:
+    with Background(latent_map_file, run, enabled=run.workers > 1 and latent_map) as job:
         sets = evaluate_run(run)
         training = training_records(run)
-        figures = write_figures(run, sets, latent_map)
+        figures = write_figures(run, sets, job if latent_map else False)
     run.record_time("report", time.perf_counter() - t0)
     wall = run.timings()
     report = {

@@ -1,0 +1,126 @@
+r"""Write docs/generative.md, the generative-model study, from its study folders.
+
+Reads each swap study's ``swap.json`` (``scripts/swap_models.py``; sealed) and the
+reconstruction figures of its pairings, and writes the page: per experiment, which side of the
+training length (the VAE or the predictors) moves what the VAE adds, in tables written by
+:func:`ppl_ood.experiment.swap.swap_markdown`, and each VAE's reconstructions. Figures are
+copied under the page's folder (``generative/<experiment>/``).
+
+Usage::
+
+    python scripts/generative_page.py runs/swap/textures runs/swap/building \
+        --out docs/generative.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+from ppl_ood.experiment.swap import effects, read_study, swap_markdown
+
+INTRO = """\
+# The generative model
+
+The method rests on one premise (paper Sec. III-B): for an unfamiliar input x* the analogues
+x ~ p(x | z), z ~ q(z | x*) spread, so the predictions spread and a risk-averse rule stops. This
+page measures where that holds in this implementation. It is written by
+`scripts/generative_page.py` from the study folders named below; rerun the commands to
+regenerate it.
+"""
+
+SWAP_INTRO = """\
+## 1. Which side flips it: the VAE's training or the predictors'?
+
+The `quick` and `converged` presets differ only in epoch caps (VAE 10 against 60, predictors 8
+against 40; same motions, seed and settings). Each study pairs every VAE with every set of
+predictors, prediction only, through the experiment's own prediction stage and report
+(`scripts/swap_models.py`, `ppl_ood/experiment/swap.py`), on the encoders `none` and
+`amortized`; the rows trained on reconstructions are left out (their predictors were trained on
+one VAE's reconstructions). The diagonal pairings recompute each run's own predictions (equal to
+the run's, by test). A cell is the + VAE row: crashes averted (%) averaged over the autonomy
+levels 50-90 %, in brackets the average over the levels it reaches with beta >= 0 (where the
+rule is risk-averse), then the AUROC of "crash within 2 s" and the mean TTC std. Each pairing's
+full table, with betas, the random rule and intervals, is `table.md` in its folder.
+"""
+
+
+def _verdict(study: dict) -> list[str]:
+    """One line per set: which side moves + VAE's mean crashes averted more (computed)."""
+    out = []
+    for eval_set in study["sets"]:
+        e = effects(study, eval_set)
+        side = "VAE" if abs(e["vae"]) > abs(e["predictors"]) else "predictors"
+        out.append(
+            f"- `{eval_set}`: VAE {study['labels'][0]} -> {study['labels'][-1]} "
+            f"{e['vae']:+.1f} points, predictors {e['predictors']:+.1f}: the {side}."
+        )
+    return out
+
+
+def build_page(folders: list[Path], out: Path) -> str:
+    """Write the page to ``out`` (figures under ``out``'s folder ``generative/``); return it."""
+    parts = [INTRO, SWAP_INTRO]
+    for folder in folders:
+        study = read_study(folder)
+        m = study["machine"]
+        runs = " ".join(f"--run {lab}={path}" for lab, path in study["runs"].items())
+        parts.append(
+            f"`python scripts/swap_models.py {runs} --seed {study['seed']} --out {folder}` at "
+            f"commit {study.get('commit', 'unknown')[:7]} on {m['cpu']} ({m['cpus']} CPUs; "
+            f"torch {m['torch']}"
+            + (f", oneDNN {m['onednn']}" if m.get("onednn") else "")
+            + ").\n"
+        )
+        parts.append("\n".join(swap_markdown(study)))
+        parts.append("Which side moves + VAE more (mean over families and the other side):\n")
+        parts.append("\n".join(_verdict(study)) + "\n")
+        dest = out.parent / "generative" / study["experiment"]
+        dest.mkdir(parents=True, exist_ok=True)
+        for lab in study["labels"]:
+            pair = folder / f"vae-{lab}+predictors-{lab}" / "figures" / "reconstructions.png"
+            if pair.is_file():
+                name = f"reconstructions_vae_{lab}.png"
+                shutil.copyfile(pair, dest / name)
+                rel = (dest / name).relative_to(out.parent).as_posix()
+                parts.append(f"The {lab} VAE's reconstructions ({study['experiment']}):\n")
+                parts.append(f"![{study['experiment']} {lab} VAE reconstructions]({rel})\n")
+    page = "\n".join(parts)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(page)
+    return page
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line (``--help``); returns the exit status."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folders", type=Path, nargs="*", help="swap study folders (swap.json)")
+    ap.add_argument("--out", type=Path, default=Path("docs/generative.md"), help="the page")
+    ap.add_argument("--tiny", action="store_true",
+                    help="a tiny study first (scripts/swap_models.py --tiny; the smoke test)")
+    args = ap.parse_args(argv)
+    if args.tiny:
+        import subprocess
+
+        study = args.out.parent / "tiny-study"
+        subprocess.run(
+            [sys.executable, str(Path(__file__).with_name("swap_models.py")), "--tiny",
+             "--no-progress", "--workers", "1", "--out", str(study)],
+            check=True, capture_output=True,
+        )  # fmt: skip
+        args.folders.append(study)
+    if not args.folders:
+        ap.error("pass swap study folders (made by scripts/swap_models.py), or --tiny")
+    try:
+        build_page(args.folders, args.out)
+    except ValueError as err:
+        print(f"generative_page.py: error: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
