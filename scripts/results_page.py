@@ -344,7 +344,8 @@ def lead_table(named: list[tuple[str, dict]]) -> list[str]:
 def compact_table(named: list[tuple[str, dict]]) -> list[str]:
     """The README's table: a row per claim and set, a column per run.
 
-    Each cell holds the verdict where beta >= 0 (with its levels), then on the whole curve
+    Each cell holds the verdict where beta >= 0 (with its levels), then on the whole curve;
+    "–" where the run has no such set
     (``python scripts/results_page.py RUNS --out PAGE --readme-table`` prints it).
     """
     labels = [label for label, _ in named]
@@ -370,7 +371,7 @@ def compact_table(named: list[tuple[str, dict]]) -> list[str]:
     for (claim, where), by in sorted(cells.items(), key=lambda kv: claims.index(kv[0][0])):
         lines.append(
             f"| {claim} | {where.split(',')[0]} | "
-            + " | ".join(by.get(lb, "not run") for lb in labels)
+            + " | ".join(by.get(lb, "–") for lb in labels)
             + " |"
         )
     return lines
