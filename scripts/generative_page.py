@@ -37,7 +37,8 @@ SWAP_INTRO = """\
 The `quick` and `converged` presets differ only in epoch caps (VAE 10 against 60, predictors 8
 against 40; same motions, seed and settings). Each study pairs every VAE with every set of
 predictors, prediction only, through the experiment's own prediction stage and report
-(`scripts/swap_models.py`, `ppl_ood/experiment/swap.py`), on the encoders `none` and
+(`scripts/swap_models.py`, `ppl_ood/experiment/swap.py`; the runs are `ppl-ood reproduce EXP
+--preset quick` and `--preset converged`), on the encoders `none` and
 `amortized`; the rows trained on reconstructions are left out (their predictors were trained on
 one VAE's reconstructions). The diagonal pairings recompute each run's own predictions (equal to
 the run's, by test). A cell is the + VAE row: crashes averted (%) averaged over the autonomy
@@ -60,13 +61,17 @@ def _verdict(study: dict) -> list[str]:
     return out
 
 
-def build_page(folders: list[Path], out: Path) -> str:
-    """Write the page to ``out`` (figures under ``out``'s folder ``generative/``); return it."""
+def build_page(folders: list[Path], out: Path, notes: Path | None = None) -> str:
+    """Write the page to ``out`` (figures under ``out``'s folder ``generative/``); return it.
+
+    ``notes``: an optional Markdown file (how the runs were made, what the numbers show) put
+    after the tables.
+    """
     parts = [INTRO, SWAP_INTRO]
     for folder in folders:
         study = read_study(folder)
         m = study["machine"]
-        runs = " ".join(f"--run {lab}={path}" for lab, path in study["runs"].items())
+        runs = " ".join(f"--run {lab}={study['runs'][lab]}" for lab in study["labels"])
         parts.append(
             f"`python scripts/swap_models.py {runs} --seed {study['seed']} --out {folder}` at "
             f"commit {study.get('commit', 'unknown')[:7]} on {m['cpu']} ({m['cpus']} CPUs; "
@@ -87,6 +92,8 @@ def build_page(folders: list[Path], out: Path) -> str:
                 rel = (dest / name).relative_to(out.parent).as_posix()
                 parts.append(f"The {lab} VAE's reconstructions ({study['experiment']}):\n")
                 parts.append(f"![{study['experiment']} {lab} VAE reconstructions]({rel})\n")
+    if notes is not None:
+        parts.append(notes.read_text())
     page = "\n".join(parts)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(page)
@@ -98,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folders", type=Path, nargs="*", help="swap study folders (swap.json)")
     ap.add_argument("--out", type=Path, default=Path("docs/generative.md"), help="the page")
+    ap.add_argument("--notes", type=Path, default=None, help="Markdown to include (optional)")
     ap.add_argument("--tiny", action="store_true",
                     help="a tiny study first (scripts/swap_models.py --tiny; the smoke test)")
     args = ap.parse_args(argv)
@@ -114,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.folders:
         ap.error("pass swap study folders (made by scripts/swap_models.py), or --tiny")
     try:
-        build_page(args.folders, args.out)
+        build_page(args.folders, args.out, args.notes)
     except ValueError as err:
         print(f"generative_page.py: error: {err}", file=sys.stderr)
         return 2

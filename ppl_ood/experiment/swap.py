@@ -347,8 +347,9 @@ def swap_markdown(study: dict) -> list[str]:
         "Epochs trained (cap): "
         + "; ".join(
             f"{lab}: " + ", ".join(
-                f"{m} {e['trained'] if e['trained'] is not None else '?'} ({e['cap']})"
-                for m, e in ep[lab].items()
+                f"{m} {ep[lab][m]['trained'] if ep[lab][m]['trained'] is not None else '?'} "
+                f"({ep[lab][m]['cap']})"
+                for m in ["vae", *fams]
             )
             for lab in labels
         ) + ".",
@@ -383,13 +384,14 @@ def swap_markdown(study: dict) -> list[str]:
                 " / ".join(f"{_fmt(a['mean_averted'])} · {a['auroc_2s']:.3f}" for a in alone)
             )
             lines.append(f"| {display_name(fam, {fam: Row(fam)})} | " + " | ".join(cells) + " |")
-        side = "the VAE" if abs(eff["vae"]) > abs(eff["predictors"]) else "the predictors"
+        side = ("the VAE moves" if abs(eff["vae"]) > abs(eff["predictors"])
+                else "the predictors move")  # fmt: skip
         lines += [
             "",
             f"From {first} to {last}, the mean crashes averted of + VAE change by "
             f"{eff['vae']:+.1f} points when the VAE changes (predictors held) and by "
-            f"{eff['predictors']:+.1f} when the predictors change (VAE held): {side} "
-            "move it more.",
+            f"{eff['predictors']:+.1f} when the predictors change (VAE held): {side} it "
+            "more.",
             "",
         ]
     return lines
