@@ -15,7 +15,12 @@ with plain ``python`` and render to notebooks (``make notebooks``). Each one sta
   ``tiny`` scale (the test suite: models trained for one epoch on 48 motions) the claims are
   computed and recorded but not checked, since nothing is learned at that scale;
 * :meth:`Tutorial.show` saves a figure under ``runs/tutorial/figures/<chapter>/`` (and shows it
-  inline in a notebook).
+  inline in a notebook);
+* :meth:`Tutorial.table` is the experiment's own Table-I table of a set (crashes averted, the
+  thresholds beta that reach each autonomy level, the levels reached with beta < 0, the
+  random rule's reference), and :meth:`Tutorial.gains` the gain of one row over another on the
+  mean over 50-90 % autonomy with a paired bootstrap interval over motions
+  (:func:`band_gain_intervals`).
 
 :func:`run_chapters` (``python -m ppl_ood.tutorial``, ``make tutorial``) runs every chapter of
 :data:`CHAPTERS` in order, in this process, and writes each chapter's seconds and claims to
@@ -42,6 +47,8 @@ __all__ = [
     "SCALES",
     "TINY",
     "ClaimFailed",
+    "band",
+    "band_gain_intervals",
     "Tutorial",
     "chapter",
     "chapter_files",
@@ -193,6 +200,40 @@ class Tutorial:
             for key in [*(row.key for row in run.rows()), NLL_ROW]
         }  # fmt: skip
 
+    def table(self, eval_set: str) -> dict:
+        """The Table-I table of every row and NLL on ``eval_set`` (:meth:`curves`' curves).
+
+        It is :func:`ppl_ood.evaluation.tables.averted_table`'s: per row ``averted`` (%) at
+        50-90 % autonomy, the ``thresholds`` that reach each level, ``below_zero`` (1 where the
+        level is reached with beta < 0), the ``neutral`` (beta = 0) point, and ``random``, the
+        random rule's crashes averted (1 - autonomy) per level.
+        """
+        from ppl_ood.evaluation.tables import averted_table
+
+        return averted_table(self.curves(eval_set))
+
+    def gains(
+        self, eval_set: str, pairs: dict[str, tuple[str, str]], n_boot: int | None = None
+    ) -> dict[str, dict]:
+        """Each pair's gain on the mean over 50-90 % autonomy, with a bootstrap interval.
+
+        Args:
+            eval_set: The evaluated set.
+            pairs: Name -> ``(row key, baseline row key)``, e.g. ``{"bbb": ("bbb+vae", "bbb")}``.
+            n_boot: Bootstrap replicates (default ``N_BOOT`` at the full scale, 20 at tiny).
+
+        Returns:
+            Name -> ``{"gain", "low", "high"}`` in points, as :func:`band_gain_intervals`.
+        """
+        from ppl_ood.experiment.evaluate import row_rules
+        from ppl_ood.experiment.tasks import read_result
+
+        run = self.run()
+        keys = sorted({k for pair in pairs.values() for k in pair})
+        rows = {k: read_result(run.prediction(0, eval_set, k)) for k in keys}
+        n = self.pick(N_BOOT, 20) if n_boot is None else n_boot
+        return band_gain_intervals(rows, row_rules(run), pairs, n_boot=n)
+
     def say(self, text: str) -> None:
         """Print prose that quotes numbers computed by the run."""
         print(text, flush=True)
@@ -239,6 +280,89 @@ class Tutorial:
             display(Image(filename=str(path)))
         print(f"figure: {path}", flush=True)
         return path
+
+
+#: Bootstrap replicates of :meth:`Tutorial.gains` at the full scale.
+N_BOOT = 400
+
+
+def band(curve) -> float:
+    """Crashes averted (%) of a curve on the mean over the autonomy levels 50-90 % (Table I's)."""
+    import numpy as np
+
+    from ppl_ood.evaluation.curves import AUTONOMY_LEVELS
+
+    return 100.0 * float(np.mean(curve.averted_at(AUTONOMY_LEVELS)))
+
+
+def band_gain_intervals(
+    rows: dict[str, dict],
+    rules: dict[str, str],
+    pairs: dict[str, tuple[str, str]],
+    n_boot: int = N_BOOT,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, dict]:
+    """Gains in crashes averted (points, mean over 50-90 %) with paired bootstrap intervals.
+
+    Each row's curve is the experiment's (:func:`ppl_ood.experiment.evaluate.row_curve`, its
+    rule swept over all its thresholds). A replicate draws N motions with replacement, the
+    same ones for every row (the rows were evaluated on the same motions), and recomputes both
+    curves of a pair: the interval says how much the gain would move with other test motions
+    of the same environment, not with other training seeds. Replicates that draw no crash
+    within 2 s are dropped.
+
+    Args:
+        rows: Row key -> its stored arrays (``collided`` (N, 16), ``index`` (N,) and what its
+            rule consumes), all on the same motions.
+        rules: Row key -> rule name (:func:`ppl_ood.experiment.evaluate.row_rules`).
+        pairs: Name -> ``(row key, baseline row key)``.
+        n_boot: Replicates.
+        level: Confidence level of the percentile interval.
+        seed: Seed of the resampling.
+
+    Returns:
+        Name -> ``{"gain": points, "low": points, "high": points, "replicates": kept}``.
+
+    Raises:
+        ValueError: When the rows cover different motions.
+    """
+    import numpy as np
+
+    from ppl_ood.experiment.evaluate import row_curve
+
+    keys = sorted({k for pair in pairs.values() for k in pair})
+    index = rows[keys[0]]["index"]
+    for k in keys:
+        if not np.array_equal(rows[k]["index"], index):
+            raise ValueError(f"rows: {k!r} covers other motions than {keys[0]!r}")
+    n = len(index)
+
+    def bands(idx: np.ndarray | None) -> dict[str, float]:
+        out = {}
+        for k in keys:
+            r = rows[k]
+            if idx is not None:
+                r = {a: v[idx] for a, v in r.items() if isinstance(v, np.ndarray) and len(v) == n}
+            out[k] = band(row_curve(k, r, rules))
+        return out
+
+    full = bands(None)
+    rng = np.random.default_rng(seed)
+    reps = []
+    for _ in range(n_boot):
+        try:
+            reps.append(bands(rng.integers(0, n, n)))
+        except ValueError:  # no crash within 2 s among the drawn motions
+            continue
+    alpha = (1.0 - level) / 2
+    out = {}
+    for name, (a, b) in pairs.items():
+        d = np.array([r[a] - r[b] for r in reps])
+        lo, hi = (np.quantile(d, [alpha, 1 - alpha]) if len(d) >= 2 else (np.nan, np.nan))
+        out[name] = {"gain": full[a] - full[b], "low": float(lo), "high": float(hi),
+                     "replicates": len(d)}  # fmt: skip
+    return out
 
 
 def source_of(obj: Any) -> str:

@@ -13,9 +13,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from ppl_ood.tutorial import CHAPTERS, ClaimFailed, Tutorial, chapter, chapter_files
+from ppl_ood.tutorial import (
+    CHAPTERS,
+    ClaimFailed,
+    Tutorial,
+    band_gain_intervals,
+    chapter,
+    chapter_files,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 FOLDER = ROOT / "tutorials"
@@ -83,3 +91,29 @@ def test_every_chapter_runs_at_the_tiny_scale(tmp_path):
     figures = {p.parent.name for p in (root / "figures").rglob("*.png")}
     assert {"01_task_and_data", "05_joint_model", "07_risk_averse"} <= figures
     assert "| all |" in done.stdout  # the per-chapter summary
+
+
+def _rows(n=200, seed=0):
+    """Two rows on the same motions: one that ranks the crashes well, one at random."""
+    rng = np.random.default_rng(seed)
+    crash = rng.random(n) < 0.4
+    collided = np.zeros((n, 16), dtype=np.uint8)
+    collided[crash, 3:] = 1  # cumulative: collided from step 3 on, so within 2 s
+    good = {"ttc_mean": np.where(crash, 1.0, 3.0) + 0.3 * rng.standard_normal(n),
+            "ttc_std": np.full(n, 0.5)}
+    bad = {"ttc_mean": 2.0 + rng.standard_normal(n), "ttc_std": np.full(n, 0.5)}
+    index = np.arange(n)
+    return {k: v | {"collided": collided, "index": index} for k, v in
+            {"good": good, "bad": bad}.items()}, {"good": "uncertainty", "bad": "uncertainty"}
+
+
+def test_band_gain_intervals_pair_the_motions():
+    rows, rules = _rows()
+    out = band_gain_intervals(rows, rules, {"self": ("good", "good"), "gain": ("good", "bad")},
+                              n_boot=50)
+    assert out["self"]["gain"] == 0 and out["self"]["low"] == 0 == out["self"]["high"]
+    g = out["gain"]
+    assert g["replicates"] == 50 and 0 < g["low"] <= g["gain"] <= g["high"]
+    moved = dict(rows["bad"], index=rows["bad"]["index"][::-1].copy())
+    with pytest.raises(ValueError, match="covers other motions"):
+        band_gain_intervals({"good": rows["good"], "bad": moved}, rules, {"g": ("good", "bad")})

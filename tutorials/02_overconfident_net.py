@@ -11,18 +11,20 @@
 # ---
 
 # %% [markdown]
-# # 2. A deterministic net is overconfident out of distribution
+# # 2. A deterministic net out of distribution: wrong, and nothing says so
 #
 # The paper's starting point (Sec. I, II): a network trained on one distribution of images
-# gives confident predictions on images unlike any it was trained on, and nothing in its
-# output says that it is guessing. Here the predictor p(y | x*, A) is one network with point
-# weights (the `deterministic` family, trained by MAP), evaluated on held-out motions of the
-# training environments and on the three test environments of chapter 1.
+# can give confident, wrong predictions on images unlike any it was trained on, and nothing in
+# its output says that it is guessing. Here the predictor p(y | x*, A) is one network with
+# point weights (the `deterministic` family, trained by MAP), evaluated on held-out motions of
+# the training environments and on the three test environments of chapter 1.
 #
 # A score that does not flatter: the label negative log-likelihood (NLL), the mean over motions
 # and the 16 steps of -log p(y_t | x*, A), against the *base rate*, a predictor that ignores the
 # image and predicts, for every step, the share of training motions that had collided by then.
 # A model that knows nothing should do no worse than the base rate; an overconfident one does.
+# Two more numbers per set: the expected calibration error (ECE) at 2 s, and the share of the
+# net's 2-s probabilities that are *confident*, below 0.1 or above 0.9.
 
 # %%
 import numpy as np
@@ -62,7 +64,7 @@ for s in sets:
     }
     tut.say(f"{s:>18}: label NLL of the net {scores[s]['net']:.3f}, of the base rate "
             f"{scores[s]['base rate']:.3f} nats per step; ECE at 2 s {scores[s]['ece_2s']:.3f}; "
-            f"{100 * scores[s]['confident']:.0f} % of its 2-s probabilities below 0.1 or above 0.9")
+            f"{100 * scores[s]['confident']:.1f} % of its 2-s probabilities below 0.1 or above 0.9")
 
 # %%
 fig = new_figure(6.0, 2.6, layout="constrained")
@@ -77,19 +79,36 @@ tut.show(fig, "label_nll")
 
 # %% [markdown]
 # In the training environments the net beats the base rate: it has learned where the walls
-# are. When walls, floor and ceiling all change (`test_all`) it does worse than the base rate,
-# and it is *more* confident than in distribution: more of its probabilities lie near 0 or 1,
-# and its calibration error grows. Nothing in one network's output tells the car that it is
-# guessing. That is the failure the rest of the tutorial addresses.
+# are. Out of distribution its calibration error grows on every test set (the ECEs above), but
+# *how* it goes wrong depends on what changed, and the confident shares above say so:
+#
+# * when the ceiling changes (`test_dark_ceiling`) or everything does (`test_all`), far more
+#   of its probabilities lie near 0 or 1 than in distribution: it is overconfident, and on
+#   `test_all` worse than the base rate;
+# * when the walls and floor change (`test`), far fewer do than on those two sets (less than
+#   half, the claim below checks it). How that share compares with the in-distribution one is
+#   not stable: runs of the same preset on different machines have put it above the
+#   in-distribution share and below it, so this chapter does not claim that the net is
+#   overconfident on `test`, only that it is miscalibrated there.
+#
+# Either way, nothing in one network's output tells the car *that* it is out of distribution:
+# a confident wrong answer and a hesitant one both look like ordinary predictions. That is the
+# failure the rest of the tutorial addresses.
 
 # %%
+conf = {s: scores[s]["confident"] for s in sets}
 tut.claim("in distribution the net's label NLL is below the base rate's",
           scores["train"]["net"] < scores["train"]["base rate"], train=scores["train"])
 tut.claim("on test_all the net's label NLL is above the base rate's (worse than ignoring x*)",
           scores["test_all"]["net"] > scores["test_all"]["base rate"], test_all=scores["test_all"])
-tut.claim("on test_all its calibration error at 2 s is more than twice that in distribution",
-          scores["test_all"]["ece_2s"] > 2 * scores["train"]["ece_2s"],
+tut.claim("on every test set its calibration error at 2 s is more than twice that in "
+          "distribution", all(scores[s]["ece_2s"] > 2 * scores["train"]["ece_2s"]
+                              for s in run.cfg.test_envs),
           ece={s: scores[s]["ece_2s"] for s in sets})
-tut.claim("on test_all more of its 2-s probabilities are near 0 or 1 than in distribution",
-          scores["test_all"]["confident"] > scores["train"]["confident"],
-          confident={s: scores[s]["confident"] for s in sets})
+tut.claim("on test_all and test_dark_ceiling more of its 2-s probabilities are near 0 or 1 "
+          "than in distribution", all(conf[s] > conf["train"]
+                                      for s in ("test_all", "test_dark_ceiling")),
+          confident=conf)
+tut.claim("on test (walls and floor) less than half as many of its 2-s probabilities are near "
+          "0 or 1 as on test_dark_ceiling or test_all",
+          conf["test"] < 0.5 * min(conf["test_dark_ceiling"], conf["test_all"]), confident=conf)

@@ -15,9 +15,20 @@
 #
 # The prior remedy (paper Sec. II, III-B, V): put a distribution over the predictor's weights w,
 # and read the spread of the predictions under p(w | data) as "I do not know". The paper
-# compares four ways to get that distribution: a point estimate (`deterministic`), the
-# bootstrap (an ensemble on resampled data), concrete dropout and Bayes by backprop (BBB).
-# In Pyro each is a *variational family*: a model with a weight site `w` and a guide for it.
+# compares four ways to approximate that distribution, and they are not all of one kind:
+#
+# * `deterministic`: a point estimate (MAP), no spread at all;
+# * `bootstrap`: an ensemble of MAP point estimates, each fit to its own resample of the
+#   training data (Efron's bootstrap). It is a frequentist resampling approximation of how much
+#   the fitted weights would vary, not a posterior fit by maximising an ELBO (the paper,
+#   Sec. IV, calls it "an effective alternative to variational Bayesian methods");
+# * concrete dropout and Bayes by backprop (BBB): *variational* approximations, a
+#   parametric q(w) fit to p(w | data) by SVI.
+#
+# In this project's code all four are *families* (`ppl_ood.models.families`): a Pyro model
+# with a weight site `w` and a guide that draws w (for the bootstrap, a draw of one member's
+# point estimate; for the deterministic family, always the same one), so that they plug into
+# the same predictive.
 #
 # First a check that variational inference in Pyro does what it says, on a problem with a
 # closed form: 1-D Bayesian linear regression, y = w x + noise, w ~ N(0, 1), noise sd known.

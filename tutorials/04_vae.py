@@ -15,18 +15,20 @@
 #
 # The paper's idea (Sec. III-A, III-C): learn a generative model of the *training* images,
 # a VAE with latents z ~ N(0, I) and a decoder p(x | z), so that an unfamiliar test image x*
-# can be explained by latents and then *decoded* into images x that look like training
+# can be explained by latents and then *decoded* into images x meant to resemble training
 # images: in-distribution analogues of x*. The predictor only ever reads those analogues.
 #
-# The VAE is trained by maximising the ELBO over the training images,
+# The VAE is trained on the training images x only, by maximising the ELBO,
 #
-#     log p(x*) >= E_q(z|x*)[log p(x* | z)] - KL(q(z | x*) || p(z)),
+#     log p(x) >= E_q(z|x)[log p(x | z)] - KL(q(z | x) || p(z)),
 #
-# with an encoder q(z | x*) (a Gaussian) amortised over images. In Pyro the VAE's `model`
-# samples z and observes x*; its `guide` is the encoder; SVI maximises the ELBO. Its negative
-# log-likelihood -log p(x*) (estimated by importance sampling with K draws from q, the IWAE
-# bound) is the "NLL" baseline of the paper: how unlikely an image is under the training
-# distribution, a task-unaware novelty score.
+# averaged over the training images, with an encoder q(z | x) (a Gaussian) amortised over
+# images. In Pyro the VAE's `model` samples z and observes a training image x; its `guide` is
+# the encoder; SVI maximises the ELBO. At test time the same encoder is applied to an image x*
+# it never saw, q(z | x*), and the decoder turns those z into analogues x. The VAE's negative
+# log-likelihood -log p(x*) of a test image (estimated by importance sampling with K draws
+# from q(z | x*), the IWAE bound) is the "NLL" baseline of the paper: how unlikely an image is
+# under the training distribution, a task-unaware novelty score.
 
 # %%
 import inspect
@@ -36,8 +38,9 @@ import torch
 
 from ppl_ood.experiment import TRAIN_SET
 from ppl_ood.figures import nll_histogram_figure, reconstructions_figure
+from ppl_ood.inference.batched import predict_motions
 from ppl_ood.inference.predictive import images_from_uint8
-from ppl_ood.models.io import load_vae
+from ppl_ood.models.io import load_family, load_vae
 from ppl_ood.models.vae import VAE
 from ppl_ood.tutorial import chapter
 from ppl_ood.workflow import read_rows
@@ -51,9 +54,14 @@ print(inspect.getsource(VAE.guide))
 # %% [markdown]
 # ## Reconstructions
 #
-# Each column: an image x* on top, then decoded samples x ~ p(x | z), z ~ q(z | x*). Training
-# images come back much as they were. Under the unseen dark ceiling the decoded images get a
-# ceiling like the training ones: the VAE explains the image by the familiar scenes it knows.
+# Each column: an image x* on top, then decoded samples x ~ p(x | z), z ~ q(z | x*), and in
+# the last row the *mean decoding*, the mean of p(x | z) at z = the encoder's mean. The
+# sampled decodings carry independent per-pixel colour noise: the pixel likelihood p(x | z)
+# treats every pixel as independent given z, and a sample draws each one. The mean decoding
+# is the smooth analogue, and it is where the scene the VAE reconstructs can be seen: training
+# images come back much as they were; under the unseen dark ceiling the mean decoding gets a
+# lighter ceiling, nearer the training ones (measured below). The predictor reads the *sampled*
+# decodings, noise included.
 
 # %%
 sets = [TRAIN_SET, "test_dark_ceiling", "test_all"]
@@ -67,17 +75,40 @@ for s in sets:
         loc, scale = vae.encode(x)
         z = loc + scale * torch.randn(n_rec, *loc.shape)  # (K, n, D)
         rec = vae.sample_x(z.reshape(-1, z.shape[-1])).clamp(0, 1).reshape(n_rec, *x.shape)
+        mean_dec = vae.decode_mean(loc)[None]  # (1, n, 3, 36, 64): the mean decoding
     images.append(x.permute(0, 2, 3, 1).numpy())
-    recons.append(rec.permute(1, 0, 3, 4, 2).numpy())  # (n, K, 36, 64, 3)
+    recons.append(torch.cat([rec, mean_dec]).permute(1, 0, 3, 4, 2).numpy())  # (n, K+1, ...)
     labels += [f"{s} {k + 1}" for k in range(n_img)]
 fig = reconstructions_figure(np.concatenate(images), np.concatenate(recons), labels,
                              groups=[s for s in sets for _ in range(n_img)])
+for ax in fig.axes:  # the last row is the mean decoding, not a sample
+    if ax.get_ylabel() == f"recon. {n_rec + 1}":
+        ax.set_ylabel("mean dec.", fontsize=8)
 tut.show(fig, "reconstructions")
 
 # %% [markdown]
+# How noisy the samples are, in a number: the mean absolute difference between a sampled
+# decoding and the mean decoding of the same z, per pixel channel (0 to 1), against the mean
+# absolute difference between neighbouring pixels of x* itself.
+
+# %%
+files, idx = run.eval_indices(TRAIN_SET, 0)
+x = images_from_uint8(read_rows(files, idx[: tut.pick(100, 8)])["images"])
+with torch.no_grad():
+    torch.manual_seed(0)
+    loc, _ = vae.encode(x)
+    noise = float((vae.sample_x(loc) - vae.decode_mean(loc)).abs().mean())
+texture = float((x[..., 1:] - x[..., :-1]).abs().mean())
+tut.say(f"sampled minus mean decoding: {noise:.3f} per pixel channel on average; neighbouring "
+        f"pixels of x* differ by {texture:.3f}")
+tut.claim("a sampled decoding differs from its mean decoding by more, per pixel, than "
+          "neighbouring pixels of x* differ from each other (the samples are noisier than "
+          "the images)", noise > texture, sample_noise=noise, x_star_neighbours=texture)
+
+# %% [markdown]
 # The ceiling is the top rows of the image. A number for the picture above: the mean
-# brightness of the top rows of x*, of its decoded analogues (their mean, z = the encoder's
-# mean), and of the training images.
+# brightness of the top rows of x* and of its mean decoding (z = the encoder's mean), in the
+# training environments and under the dark ceiling.
 
 # %%
 top = slice(0, 6)  # the top 6 of 36 rows: ceiling in every environment
@@ -118,3 +149,33 @@ for s, m in med.items():
     tut.say(f"{s:>18}: median NLL {m:.0f} nats ({m / (36 * 64 * 3 * np.log(2)):.3f} bits/dim)")
 tut.claim("every test set's median NLL is above the training environments'",
           all(med[s] > med[TRAIN_SET] for s in run.cfg.test_envs), medians=med)
+
+# %% [markdown]
+# ## How much of the predictor's spread is pixel noise
+#
+# With the VAE in the graph even the deterministic predictor gets a TTC spread (chapter 5):
+# its one weight vector reads S different analogues. Two things make the analogues differ:
+# the latents z ~ q(z | x*) and the per-pixel noise of the sampled decoding. Reading the mean
+# decoding instead (`decode="mean"`) removes the second, so the share of the TTC variance that
+# is pixel noise is 1 - var(mean decoding) / var(sampled decoding), averaged over motions
+# (chapter 10, exercise 2, asks what this does to crashes averted). On this run it is most of
+# the spread: much of what looks like the VAE's uncertainty about the scene is the noise of
+# the pixel likelihood.
+
+# %%
+det = load_family(run.checkpoint(0, "deterministic"))
+pixel_share = {}
+for s in (TRAIN_SET, "test_dark_ceiling"):
+    files, idx = run.eval_indices(s, 0)
+    r = read_rows(files, idx[: tut.pick(150, 12)])
+    x, a = images_from_uint8(r["images"]), torch.as_tensor(r["actions"])
+    var = {d: float(np.mean(predict_motions(vae, det, x, a, num_samples=run.cfg.samples,
+                                            decode=d, seed=0).ttc_std ** 2))
+           for d in ("sample", "mean")}
+    pixel_share[s] = 1 - var["mean"] / var["sample"]
+    tut.say(f"{s:>18}: deterministic + VAE, mean TTC variance {var['sample']:.3g} s^2 with "
+            f"sampled decodings, {var['mean']:.3g} s^2 with the mean decoding: pixel noise is "
+            f"{100 * pixel_share[s]:.0f} % of the spread")
+tut.claim("pixel noise is most of the deterministic + VAE spread but not all of it (between 50 "
+          "and 100 % of the TTC variance on both sets)",
+          all(0.5 < v < 1 for v in pixel_share.values()), share=pixel_share)

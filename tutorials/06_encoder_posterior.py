@@ -24,7 +24,7 @@
 #
 # * the amortized q(z | x*);
 # * HMC (`ppl_ood.inference.mcmc`), several chains per image; R-hat compares the chains: near
-#   1 when they agree, above 1.05 when they have not mixed;
+#   1 when they agree, larger when they sample different regions;
 # * tempered sequential Monte Carlo (`ppl_ood.inference.smc`), which moves particles from a
 #   Laplace approximation to the posterior through a ladder of temperatures, and estimates
 #   log p(x*) on the way; R-hat here compares independent SMC runs.
@@ -84,7 +84,7 @@ for i in range(n_img):
     pts = emb.points
     ax = fig.add_subplot(1, n_img, i + 1)
     ax.scatter(*pts[:N].T, s=6, label="q(z | x*)", color="grey")
-    ax.scatter(*pts[N : N + len(smc)].T, s=6, label="SMC", color="tab:green")
+    ax.scatter(*pts[N : N + len(smc)].T, s=6, label="SMC", color="tab:purple")
     start = N + len(smc)
     for c in range(chains.shape[0]):
         seg = pts[start + c * chains.shape[1] : start + (c + 1) * chains.shape[1]]
@@ -95,16 +95,24 @@ for i in range(n_img):
 tut.show(fig, "latent_draws")
 
 # %% [markdown]
-# Read the R-hats plainly: a value above 1.05 means the runs (or chains) disagree about the
-# posterior, so the draws are not yet a sample from it. With few draws even exact independent
-# draws give R-hats a little above 1, so the chapter also prints that floor. On these images,
-# at this budget, neither sampler reaches it (the claim below checks it): a 32-dimensional
-# posterior of a VAE is hard to sample, and the latent picture shows HMC's chains each in
-# their own region. The SMC estimate of log p(x*) is far above the IWAE bound computed with
-# the amortized q (the gaps are printed below): q puts its draws far from where the
-# posterior's mass is. What a better p(z | x*) does to the crash predictions was measured in
-# the converged experiments (docs/results_dense.md, the SMC tables): a little better than q on
-# unfamiliar inputs, not a cure.
+# Read the R-hats against a baseline, not against a fixed cut-off such as 1.05: R-hat computed
+# from few draws has a sampling spread of its own, so even exact, independent draws of the same
+# shape give R-hats above 1, and above 1.05 here (the range over 20 repeated sets of
+# independent draws is printed below). A sampler whose R-hat lies within that range cannot be
+# told apart from independent draws by R-hat; one above its top has runs (or chains) that
+# disagree about the posterior. The shape matters: the SMC R-hat compares 3 runs of N draws
+# each, while HMC's N draws are split over its 4 chains, so each chain has only a few, and
+# independent draws of *that* shape already give R-hats as large as some of HMC's. So, at this
+# budget: SMC's runs disagree (their R-hat is above the independent range on every image), and
+# R-hat says little about HMC (on some image its R-hat lies inside the independent range).
+# The latent picture above is evidence of another kind: in its first two principal components
+# HMC's draws lie among SMC's, far from q's, so the two samplers agree on where the mass is
+# even where R-hat cannot certify either. A 32-dimensional posterior of a VAE is hard to
+# sample. The SMC estimate of
+# log p(x*) is far above the IWAE bound computed with the amortized q (the gaps are printed
+# below): q puts its draws far from where the posterior's mass is. What a better p(z | x*) does
+# to the crash predictions was measured in the converged experiments (docs/results_dense.md,
+# the SMC tables): a little better than q on unfamiliar inputs, not a cure.
 
 # %%
 gap = smc_logp.mean(0) - iwae.numpy()
@@ -112,15 +120,37 @@ tut.claim("on every image SMC's log p(x*) is above the amortized IWAE bound",
           bool((gap > 0).all()), gap_nats=gap)
 tut.claim("the three SMC runs agree on log p(x*) within 5 nats (sd) on every image",
           bool((smc_logp.std(0) < 5).all()), spread=smc_logp.std(0))
-dist_q = (torch.cat([r.samples for r in smc_runs], 1).mean(1) - q_loc).norm(dim=-1)
-tut.say("distance from q's mean to the SMC posterior mean, prior units: "
-        + ", ".join(f"{float(d):.2f}" for d in dist_q))
-# The R-hat of exact, independent draws of the same shape (3 runs of N draws, the max over the
-# latent dims): the floor of what the samplers could show here.
-iid = smc_r_hat([torch.randn(n_img, N, q_loc.shape[1]) for _ in range(3)]).numpy()
-tut.say("R-hat of independent Gaussian draws of the same shape: "
-        + ", ".join(f"{v:.3f}" for v in iid))
-tut.claim("at this budget SMC and HMC both stay above the R-hat of independent draws of the "
-          "same shape on every image (neither has mixed)",
-          bool((smc_rhat > iid).all() and (hmc.r_hat.numpy() > iid).all()),
-          smc=smc_rhat, hmc=hmc.r_hat.numpy(), independent=iid)
+smc_mean = torch.cat([r.samples for r in smc_runs], 1).mean(1)  # (n, D)
+dist_q = (smc_mean - q_loc).norm(dim=-1)
+dist_hmc = (hmc.chains.mean(dim=(0, 1)) - smc_mean).norm(dim=-1)  # (n,)
+tut.say("distance to the SMC posterior mean, prior units: from q's mean "
+        + ", ".join(f"{float(d):.2f}" for d in dist_q) + "; from HMC's mean "
+        + ", ".join(f"{float(d):.2f}" for d in dist_hmc))
+tut.claim("on every image HMC's mean lies closer to SMC's than q's mean does (the samplers agree "
+          "on where the mass is, q does not)", bool((dist_hmc < dist_q).all()),
+          q=dist_q.numpy(), hmc=dist_hmc.numpy())
+# The R-hat of exact, independent draws of the same shapes (3 runs of N draws for SMC; for HMC
+# its chains of their number of draws each; the max over the latent dims), over 20 repeated
+# sets: the range of what a perfect sampler would show here.
+D = q_loc.shape[1]
+C, L = hmc.chains.shape[0], hmc.chains.shape[1]  # chains, draws per chain
+iid_smc = np.stack([smc_r_hat([torch.randn(n_img, N, D) for _ in range(3)]).numpy()
+                    for _ in range(20)])  # (20, n)
+iid_hmc = np.stack([smc_r_hat([torch.randn(n_img, L, D) for _ in range(C)]).numpy()
+                    for _ in range(20)])
+tut.say(f"R-hat of independent draws, 20 repeats: 3 runs of {N} draws "
+        f"{iid_smc.min():.3f}-{iid_smc.max():.3f}, {C} chains of {L} draws "
+        f"{iid_hmc.min():.3f}-{iid_hmc.max():.3f}; the samplers: SMC "
+        + ", ".join(f"{v:.3f}" for v in smc_rhat) + "; HMC "
+        + ", ".join(f"{float(v):.3f}" for v in hmc.r_hat))
+tut.claim("independent draws of the same shape give R-hats above 1.05 on some repeat (a fixed "
+          "1.05 cut-off is not the baseline at this number of draws)",
+          bool(max(iid_smc.max(), iid_hmc.max()) > 1.05),
+          iid_smc=[iid_smc.min(), iid_smc.max()], iid_hmc=[iid_hmc.min(), iid_hmc.max()])
+tut.claim("at this budget SMC's R-hat is above the largest R-hat of 20 sets of independent draws "
+          "of its shape on every image (its runs have not mixed)",
+          bool((smc_rhat > iid_smc.max()).all()), smc=smc_rhat, independent_max=iid_smc.max())
+tut.claim("HMC's chains are too short for R-hat to judge: on some image its R-hat lies below the "
+          "largest R-hat of independent draws of its shape",
+          bool((hmc.r_hat.numpy() < iid_hmc.max()).any()), hmc=hmc.r_hat.numpy(),
+          independent_max=iid_hmc.max())

@@ -17,19 +17,25 @@
 #
 #     mean(TTC) - beta * std(TTC) < 2 s.
 #
-# beta sets how much the car fears what it does not know: beta = 0 trusts the mean, a large
-# beta stops wherever the predictions disagree. Sweeping beta trades *autonomy* (the share of
-# motions the car drives on) against *crashes averted* (the share of the motions that crash
-# within 2 s on which it stopped). The paper's Fig. 4 draws that trade-off; its Table I
-# reports crashes averted at 50-90 % autonomy. The deterministic baseline, which has no std,
-# sweeps mean - beta < 2 s; the NLL baseline stops when the VAE's NLL of x* is above a threshold.
+# At beta > 0 the rule is risk-averse: the more the predictions disagree (the larger the std),
+# the sooner the car stops. At beta = 0 it trusts the mean alone. At beta < 0 it reads
+# mean + |beta| * std < 2 s: there more spread makes the car *drive on*, the opposite of what
+# the method is for. Sweeping beta trades *autonomy* (the share of motions the car drives on)
+# against *crashes averted* (the share of the motions that crash within 2 s on which it
+# stopped). The paper's Fig. 4 (Sec. V-A) draws that trade-off in simulation; its Table I
+# reports crashes averted at 50-90 % autonomy for the real car in an unseen building
+# (Sec. V-C), an experiment this tutorial does not have. The deterministic baseline, which has
+# no std, sweeps mean - beta < 2 s; the NLL baseline stops when the VAE's NLL of x* is above a
+# threshold. A rule that stops on motions at random averts, on average, 1 - autonomy of the
+# crashes: every table below ends with that reference.
 
 # %%
 import inspect
 
 import numpy as np
 
-from ppl_ood.evaluation.tables import averted_table, table_markdown
+from ppl_ood.evaluation.rules import get_rule
+from ppl_ood.evaluation.tables import table_markdown, thresholds_markdown
 from ppl_ood.experiment import TRAIN_SET, Row
 from ppl_ood.figures import curves_figure, rule_scatter_figure
 from ppl_ood.tutorial import Tutorial, chapter
@@ -41,56 +47,153 @@ cfg = run.cfg
 # %% [markdown]
 # ## The rule in the (mean, std) plane
 #
-# Each point is one motion (bootstrap + VAE); the car asks for help left of a line. Motions
-# under the unseen ceiling sit at larger std than the familiar ones.
+# Each point is one motion (bootstrap + VAE): its TTC std on the horizontal axis, its TTC
+# mean on the vertical one. The line of a beta is mean = 2 + beta * std; the car asks for help
+# on the motions *below* it. At beta = 0 the line is flat (mean < 2 s); at beta > 0 it rises,
+# so a motion with a large std is handed over even with a mean above 2 s; at beta < 0 it
+# falls, so a motion with a mean below 2 s drives on if its std is large enough.
 
 # %%
 groups = {s: (r["ttc_mean"], r["ttc_std"]) for s in (TRAIN_SET, "test_dark_ceiling")
           for r in [tut.predictions(s, "bootstrap", "amortized")]}
-tut.show(rule_scatter_figure(groups, betas=(0.0, 1.0, 2.0), title="bootstrap + VAE"), "scatter")
+tut.show(rule_scatter_figure(groups, betas=(-1.0, 0.0, 1.0, 2.0), title="bootstrap + VAE"),
+         "scatter")
 med_std = {s: float(np.median(sd)) for s, (_, sd) in groups.items()}
 tut.claim("the median TTC std is larger under the unseen ceiling than in the training "
           "environments", med_std["test_dark_ceiling"] > med_std[TRAIN_SET], median_std=med_std)
 for s, (m, sd) in groups.items():
     tut.say(f"{s:>18}: the car asks for help on {100 * np.mean(m - sd < 2):.0f} % of motions "
-            f"at beta = 1 ({100 * np.mean(m < 2):.0f} % at beta = 0)")
+            f"at beta = 1, {100 * np.mean(m < 2):.0f} % at beta = 0, "
+            f"{100 * np.mean(m + sd < 2):.0f} % at beta = -1")
+
+# %% [markdown]
+# ## The sweep is a ranking by (mean - 2) / std
+#
+# Solve the rule for beta: motion i is handed over exactly when beta > b_i, its break-even
+# value b_i = (mean_i - 2) / std_i. Sweeping beta from -inf to +inf therefore hands the motions
+# over one by one in the order of b_i, and an autonomy level fixes how many are handed over,
+# hence the beta that reaches it. The motions with mean < 2 s have b_i < 0 and go first,
+# those with the lowest mean and the smallest std first of all, those with a mean just below
+# 2 s and a large std last; beta = 0 hands over all of them; every autonomy level *above* that
+# point's is reached with beta < 0, where the rule is no longer risk-averse.
+# `ppl_ood.evaluation.rules` computes b_i (`break_even`) and sweeps it exactly; a check that
+# the literal rule agrees with the ranking:
+
+# %%
+rule = get_rule("uncertainty")
+m, sd = groups["test_dark_ceiling"]
+b = rule.break_even(ttc_mean=m, ttc_std=sd)  # (N,) (mean - 2) / std
+agree = {}
+for beta in (-1.0, 0.0, 1.0):
+    stop = rule.intervene(beta, ttc_mean=m, ttc_std=sd)
+    agree[beta] = bool(np.array_equal(stop, b < beta))
+    tut.say(f"beta = {beta:+.0f}: the rule hands over {100 * stop.mean():.0f} % of the "
+            f"dark-ceiling motions; (mean - 2) / std < beta: {100 * np.mean(b < beta):.0f} %")
+tut.claim("at beta = -1, 0 and 1 the rule hands over exactly the motions whose "
+          "(mean - 2) / std is below beta", all(agree.values()), agree=agree)
 
 # %% [markdown]
 # ## Crashes averted, with and without the VAE
-
-
 #
-# Each row's rule sweeps all its thresholds (`ppl_ood.evaluation.rules.sweep`); the curves
-# below are those the experiment's own tables are made of:
+# Three sets: `test`, new walls and floor (the change of the paper's Sec. V-A, Fig. 4);
+# `test_dark_ceiling`, only the ceiling changed (the paper's Sec. I example of a change that
+# should not matter; not one of its experiments); and the held-out motions of the training
+# environments. Each row's rule sweeps all its thresholds (`ppl_ood.evaluation.rules.sweep`);
+# the curves and tables are those the experiment's own report is made of:
 
 # %%
 print(inspect.getsource(Tutorial.curves))
-band = {}
-for s in ("test_dark_ceiling", TRAIN_SET):
-    curves = tut.curves(s)
-    tut.show(curves_figure(curves, title=f"{s}: crashes averted"), f"curves_{s}")
-    table = averted_table(curves)
-    print(f"\n{s}\n" + table_markdown(table))
+SETS = ("test", "test_dark_ceiling", TRAIN_SET)
+tables, band, below = {}, {}, {}
+for s in SETS:
+    tut.show(curves_figure(tut.curves(s), title=f"{s}: crashes averted"), f"curves_{s}")
+    tables[s] = table = tut.table(s)
+    print(f"\n{s}: crashes averted (%)\n" + table_markdown(table))
+    print(f"{s}: the beta that reaches each level (†: beta < 0)\n" + thresholds_markdown(table))
     band[s] = {row["method"]: float(np.mean(row["averted"])) for row in table["rows"]}
+    below[s] = {row["method"]: [f"{c}" for c, k in zip(table["columns"], row["below_zero"])
+                                if k]
+                for row in table["rows"] if row["below_zero"] is not None}
+    tut.say(f"{s}: levels reached with beta < 0: "
+            + "; ".join(f"{k} {', '.join(v) or 'none'}" for k, v in below[s].items()))
+random_band = float(np.mean(tables[TRAIN_SET]["random"]))
+n_levels = len(tables[TRAIN_SET]["columns"])
+tut.say(f"the random rule averts {random_band:.1f} % of the crashes on the mean over 50-90 % "
+        "autonomy (1 - autonomy at each level)")
 
 # %% [markdown]
-# Under the unseen ceiling (a change that does not move a single wall) the predictors read
-# the dark ceiling as a different scene; their decoded analogues have a familiar ceiling, so
-# with the VAE every family stops on more of the crashes, on the mean over 50-90 % autonomy.
-# The NLL alone averts fewer than any predictor, with or without the VAE. In the training
-# environments the predictors are alike. These are the paper's findings (Sec. V-A) at the
-# tutorial's scale, one seed; trained to convergence the gain under the ceiling vanishes
-# (docs/results_dense.md, `converged`).
+# Read each table with the beta table under it: a cell marked † is reached with beta < 0, where
+# more spread makes the car drive on, not stop; and the last column is the beta = 0
+# point, the autonomy at which the mean alone decides. (For the Deterministic row beta is in
+# seconds, mean - beta < 2 s: beta < 0 there means it stops only below 2 - |beta| s.) Every
+# level above the beta = 0 point's autonomy needs beta < 0. Under the dark ceiling the
+# predictors put the mean TTC below 2 s on most motions (the beta = 0 column), so the beta = 0
+# point lies at low autonomy and the whole 50-90 % range is reached with beta < 0: there the
+# table measures the *ranking* of the motions by (mean - 2) / std, not the risk-averse rule of
+# the paper at work.
+#
+# ## The gains of the VAE, with intervals
+#
+# For every family, crashes averted with the VAE minus without, on the mean over 50-90 %
+# autonomy, with a 95 % bootstrap interval over the test motions (the same motions resampled
+# for both rows; it says how much the gain would move with other motions of the same
+# environment, not with another training seed: one seed is all this run has).
+
+# %%
+gains = {}
+for s in ("test", "test_dark_ceiling"):
+    gains[s] = tut.gains(s, {f: (Row(f, "amortized").key, Row(f, "none").key)
+                             for f in cfg.families})
+    tut.say(f"{s}: + VAE minus without (points, mean over 50-90 %): " + ", ".join(
+        f"{f} {g['gain']:+.1f} [{g['low']:+.1f}, {g['high']:+.1f}]" for f, g in gains[s].items()))
+
+# %% [markdown]
+# What this run shows, and which is which:
+#
+# * **`test` (new walls and floor: the change of the paper's Sec. V-A, Fig. 4).** The paper
+#   reports a gain with the VAE for every family there. At the tutorial's preset and seed the
+#   VAE gains here too (the gains and intervals above; the claims below check them), and the
+#   rows with the VAE reach most of the range with beta >= 0. The project's larger runs do
+#   *not* reproduce it: over three seeds of the `quick` preset every family + VAE loses points
+#   on `test`, and more in the `converged` run (docs/results_dense.md). The intervals above are
+#   over motions, not seeds or training budgets, so they do not cover that; read this row as
+#   "at this scale, on this seed".
+# * **`test_dark_ceiling` (only the ceiling: the paper's Sec. I example of a change that
+#   should not matter; not one of its experiments).** The mean decoding of the analogues has a
+#   familiar ceiling (chapter 4), and with the VAE every family stops on more of the crashes,
+#   on the mean over 50-90 % autonomy; the NLL alone averts fewer than any predictor. Every
+#   cell is reached with beta < 0 (above), so what the VAE improves is the ranking by
+#   (mean - 2) / std. Trained to convergence the gain under the ceiling vanishes
+#   (docs/results_dense.md, `converged`).
+# * **Training environments.** The predictors are alike (the paper's appendix table says the
+#   same of the real car).
+# * **Table I** (Sec. V-C) is the real car in an unseen building; the tutorial has no
+#   counterpart of it.
 
 # %%
 dark = band["test_dark_ceiling"]
-gains = {f: dark[Row(f, "amortized").label] - dark[Row(f, "none").label] for f in cfg.families}
-tut.say("mean over 50-90 % autonomy under the dark ceiling, + VAE minus without: "
-        + ", ".join(f"{f} {g:+.1f}" for f, g in gains.items()) + " points")
-tut.claim("under the dark ceiling every family averts more crashes with the VAE (50-90 %)",
-          all(g > 0 for g in gains.values()), gains=gains)
+tut.claim("under the dark ceiling every family averts more crashes with the VAE (50-90 %), and "
+          "the bootstrap interval of every gain lies above 0",
+          all(g["gain"] > 0 and g["low"] > 0 for g in gains["test_dark_ceiling"].values()),
+          gains=gains["test_dark_ceiling"])
+tut.claim("on test (V-A's change) every family averts more crashes with the VAE (50-90 %), and "
+          "the bootstrap interval of every gain lies above 0",
+          all(g["gain"] > 0 and g["low"] > 0 for g in gains["test"].values()),
+          gains=gains["test"])
+vae_rows = {Row(f, "amortized").label for f in cfg.families}
+tut.claim("on test every row without the VAE reaches every level with beta < 0, every row with "
+          "it at most 2 of the 5 (most of the range with beta >= 0)",
+          all(len(v) <= 2 if k in vae_rows else len(v) == n_levels
+              for k, v in below["test"].items()), below_zero=below["test"])
 tut.claim("under the dark ceiling NLL alone averts fewer crashes than every row, with or without "
           "the VAE", all(dark["NLL"] < v for k, v in dark.items() if k != "NLL"), band=dark)
+tut.claim("under the dark ceiling every row reaches every level 50-90 % with beta < 0",
+          all(len(v) == n_levels for v in below["test_dark_ceiling"].values()),
+          below_zero=below["test_dark_ceiling"])
+tut.claim("in the training environments the 50 % level is reached with beta >= 0 by every row "
+          "and the 90 % level with beta < 0 by every row",
+          all("50%" not in v and "90%" in v for v in below[TRAIN_SET].values()),
+          below_zero=below[TRAIN_SET])
 train = [v for k, v in band[TRAIN_SET].items() if k != "NLL"]
 tut.claim("in the training environments every family, with or without the VAE, is within "
           "5 points of the others", max(train) - min(train) < 5, spread=max(train) - min(train))

@@ -24,7 +24,7 @@ import torch
 
 from ppl_ood.data.generate import generate_env
 from ppl_ood.data.storage import crash_shares, read_motions
-from ppl_ood.evaluation.rules import sweep
+from ppl_ood.evaluation.rules import get_rule, sweep
 from ppl_ood.evaluation.tables import averted_table
 from ppl_ood.experiment import TRAIN_SET
 from ppl_ood.inference.batched import predict_motions
@@ -49,6 +49,12 @@ def averted(pred, collided):
     """Mean crashes averted (%) over 50-90 % autonomy of the rule mean - beta * std < 2 s."""
     c = sweep("uncertainty", collided, ttc_mean=pred.ttc_mean, ttc_std=pred.ttc_std)
     return float(np.mean(averted_table({"x": c})["rows"][0]["averted"]))
+
+
+# The reference every crashes-averted number is read against: stopping at random averts
+# 1 - autonomy of the crashes, 30 % on the mean over 50-90 %.
+RANDOM = float(np.mean(averted_table({})["random"]))
+tut.say(f"the random rule averts {RANDOM:.1f} % of the crashes on the mean over 50-90 % autonomy")
 
 
 # %% [markdown]
@@ -76,14 +82,23 @@ tut.claim("the sampled TTC spreads most (it adds the coin flip of each curve to 
 #
 # The predictor reads x ~ p(x | z), pixel noise included. What if it reads the decoder's mean
 # image instead (`decode="mean"`)? Then all the spread from the VAE comes from z alone.
+# How much of the deterministic + VAE spread goes, and does the car then avert more or fewer
+# crashes under the dark ceiling? (Chapter 4 measures the first on its own motions.)
 
 # %%
 det = load_family(run.checkpoint(0, "deterministic"))
 dec = {d: predict_motions(vae, det, x_dark, a_dark, num_samples=S, decode=d, seed=0)
        for d in ("sample", "mean")}
+avert = {d: averted(p, dark["collided"]) for d, p in dec.items()}
 for d, p in dec.items():
     tut.say(f"deterministic + VAE, decode={d:>6}: median TTC std {np.median(p.ttc_std):.3f} s, "
-            f"crashes averted (50-90 %) {averted(p, dark['collided']):.1f} %")
+            f"crashes averted (50-90 %) {avert[d]:.1f} % (random rule {RANDOM:.1f} %)")
+share = 1 - np.mean(dec["mean"].ttc_std ** 2) / np.mean(dec["sample"].ttc_std ** 2)
+tut.say(f"the answer on this run: pixel noise is {100 * share:.0f} % of the TTC variance; "
+        f"reading the mean decoding averts {abs(avert['mean'] - avert['sample']):.1f} points "
+        + ("more" if avert["mean"] > avert["sample"] else "fewer") + f" crashes on these "
+        f"{len(x_dark)} dark-ceiling motions (one seed; chapter 7 gives the scale of the "
+        "bootstrap intervals on such differences)")
 tut.claim("mean decoding leaves a spread (from z alone) on the dark-ceiling motions",
           np.median(dec["mean"].ttc_std) > 0,
           medians={d: float(np.median(p.ttc_std)) for d, p in dec.items()})
@@ -91,30 +106,63 @@ tut.claim("mean decoding leaves a spread (from z alone) on the dark-ceiling moti
 # %% [markdown]
 # ## Exercise 3: a wider and a tempered BBB
 #
-# The tutorial's BBB has almost no spread (chapter 3): its posterior scales start at 1e-3 and
-# a few epochs do not widen them. Train BBB with a wider start (`init_scale`), once with the
-# KL term at full weight and once tempered (`kl_weight` below 1: the data count more than the
-# prior), and compare their TTC std with the tutorial's BBB.
+# The tutorial's BBB has almost no spread (chapter 3): its posterior scales start at
+# `init_scale` 1e-3 and a few epochs do not widen them. Two questions, each answered by
+# changing one thing only (same epochs, same seed, same data):
+#
+# 1. Does a wider start (`init_scale` 0.05 instead of 1e-3, KL at full weight) give a larger
+#    TTC spread after the same training?
+# 2. At that wider start, does tempering the KL term (`kl_weight` 0.1: the data count more
+#    than the prior) give a larger or a smaller TTC spread?
 
 # %%
 cfg = TrainConfig(epochs=tut.pick(3, 1), batch_size=64, seed=0, progress=False)
+VARIANTS = {"init 1e-3, kl 1": (1e-3, 1.0), "init 0.05, kl 1": (0.05, 1.0),
+            "init 0.05, kl 0.1": (0.05, 0.1)}
 variants = {}
-for name, kl in (("bbb, init_scale 0.05", 1.0), ("bbb, init_scale 0.05, kl_weight 0.1", 0.1)):
-    variants[name] = build_model("bbb", seed=0, options={"init_scale": 0.05, "kl_weight": kl})
-    train_from_files(variants[name], run.train_files(), tut.root / f"bbb_kl{kl:g}", cfg,
-                     val_fraction=run.cfg.val_fraction, restart_on_mismatch=True)
-bbb_run = load_family(run.checkpoint(0, "bbb"))
+for name, (init, kl) in VARIANTS.items():
+    variants[name] = build_model("bbb", seed=0, options={"init_scale": init, "kl_weight": kl})
+    train_from_files(variants[name], run.train_files(), tut.root / f"bbb_init{init:g}_kl{kl:g}",
+                     cfg, val_fraction=run.cfg.val_fraction, restart_on_mismatch=True)
 files, idx = run.eval_indices(TRAIN_SET, 0)
 held = read_rows(files, idx[: tut.pick(150, 12)])
 x_held, a_held = images_from_uint8(held["images"]), torch.as_tensor(held["actions"])
 med = {name: float(np.median(predict_motions(None, f, x_held, a_held, encoder="none",
                                              num_samples=S, seed=0).ttc_std))
-       for name, f in {"bbb (tutorial)": bbb_run, **variants}.items()}
-tut.say("median TTC std without the VAE, held-out training motions: "
-        + ", ".join(f"{k} {v:.3f} s" for k, v in med.items()))
-tut.claim("both wider BBB posteriors give a larger TTC std than the tutorial's BBB",
-          all(v > med["bbb (tutorial)"] for k, v in med.items() if k != "bbb (tutorial)"),
-          medians=med)
+       for name, f in variants.items()}
+q_scale = {name: float(f.scale().median()) for name, f in variants.items()}
+for name in variants:
+    tut.say(f"bbb {name:>17}, {cfg.epochs} epochs: median posterior scale of a weight "
+            f"{q_scale[name]:.4f}, median TTC std without the VAE {med[name]:.3f} s "
+            "(held-out training motions)")
+tut.say(f"the weight prior's standard deviation: {variants['init 0.05, kl 1'].prior_scale:g}")
+wider = med["init 0.05, kl 1"] > med["init 1e-3, kl 1"]
+tempered = med["init 0.05, kl 0.1"] > med["init 0.05, kl 1"]
+tut.say("the answers on this run: 1. the wider start gives a "
+        + ("larger" if wider else "smaller") + " TTC spread; 2. tempering gives a "
+        + ("larger" if tempered else "smaller") + " one")
+tut.claim("1. at the same epochs and KL weight, starting the scales at 0.05 gives a larger median "
+          "TTC std than starting at 1e-3", wider, medians=med, scales=q_scale)
+tut.claim("2. at the same start and epochs, tempering the KL (kl_weight 0.1) gives a larger "
+          "median TTC std than kl_weight 1", tempered, medians=med, scales=q_scale)
+
+# %% [markdown]
+# Why tempering can *widen* the predictions while it narrows q: the KL term pulls every
+# weight's posterior scale toward the prior's (printed above, far wider than 0.05), so a
+# smaller `kl_weight` lets the data shrink the scales more, and the median scales printed
+# above are smaller with it. The TTC spread is not the width of q alone: it is how much the
+# predicted curves move under those weight draws, which also depends on where the means went
+# (the KL term also pulls the means toward 0). After these few epochs the scales have moved
+# little from where they started (the second claim below), so the start decides most of the
+# spread.
+
+# %%
+tut.claim("tempering (kl_weight 0.1) gives smaller median posterior scales than kl_weight 1 at "
+          "the same start and epochs", q_scale["init 0.05, kl 0.1"] < q_scale["init 0.05, kl 1"],
+          scales=q_scale)
+tut.claim("after these epochs every variant's median posterior scale is within a factor 2 of "
+          "its start", all(0.5 < q_scale[k] / VARIANTS[k][0] < 2 for k in VARIANTS),
+          scales=q_scale, starts={k: v[0] for k, v in VARIANTS.items()})
 
 # %% [markdown]
 # ## Exercise 4: your own scenario, with cones
@@ -176,24 +224,41 @@ tut.claim("the cones cause some of the crashes (at least 5 % of those within 2 s
           shares.get("cone", 0.0) >= 0.05, shares=shares)
 
 m = read_motions(path)
-hit = (m.hit_kind_names() == "cone") & m.collided[:, CRASH_STEP_2S].astype(bool)
+crash = m.collided[:, CRASH_STEP_2S].astype(bool)
+hit = (m.hit_kind_names() == "cone") & crash
+other = crash & ~hit
 x_c, a_c = images_from_uint8(m.images), torch.as_tensor(m.actions)
+rule = get_rule("uncertainty")
 asks = {}
 for enc in ("none", "amortized"):
     p = predict_motions(vae if enc == "amortized" else None, boot, x_c, a_c, encoder=enc,
                         num_samples=S, seed=0)
-    stop = p.ttc_mean - p.ttc_std < 2  # the rule at beta = 1
-    asks[enc] = {"cone crashes": float(np.mean(stop[hit])), "all motions": float(np.mean(stop))}
-    tut.say(f"bootstrap, encoder {enc:>9}: the car asks for help (beta = 1) on "
-            f"{100 * asks[enc]['cone crashes']:.0f} % of the {int(hit.sum())} cone crashes "
-            f"within 2 s, on {100 * asks[enc]['all motions']:.0f} % of all motions")
+    inputs = {"ttc_mean": p.ttc_mean, "ttc_std": p.ttc_std}
+    # The same autonomy for both rows: the beta that reaches 70 % on these motions.
+    beta = float(sweep(rule, m.collided, **inputs).thresholds_at(0.7)[0, 0])
+    stop = rule.intervene(beta, **inputs)
+    asks[enc] = {"beta": beta, "autonomy": 1 - float(stop.mean()),
+                 "cone crashes": float(stop[hit].mean()),
+                 "other crashes": float(stop[other].mean())}
+    a = asks[enc]
+    tut.say(f"bootstrap, encoder {enc:>9}, beta {beta:+.2f} ({100 * a['autonomy']:.0f} % "
+            f"autonomy): the car stops on {100 * a['cone crashes']:.0f} % of the "
+            f"{int(hit.sum())} cone crashes within 2 s and on {100 * a['other crashes']:.0f} % "
+            f"of the {int(other.sum())} other crashes; stopping at random would stop on "
+            f"{100 * (1 - a['autonomy']):.0f} % of each")
 
 # %% [markdown]
-# The answer on this run: the predictor hardly sees the cones. With or without the VAE the car
-# stops on a smaller share of the cone crashes than of the motions overall: an unfamiliar
-# object is exactly where the method should worry, and here it does not (chapter 8).
+# The answer on this run, at the same autonomy (70 %) for both rows: the predictor hardly sees
+# the cones. With or without the VAE the car stops on a smaller share of the cone crashes than
+# of the crashes into walls and boxes, and on fewer of them than a random rule would: an
+# unfamiliar object is exactly where the method should worry, and here it does not
+# (chapter 8). The cone crashes are few (their number is printed above), so read the shares as
+# coarse.
 
 # %%
-tut.claim("with and without the VAE the car stops on a smaller share of the cone crashes than "
-          "of all motions", all(v["cone crashes"] < v["all motions"] for v in asks.values()),
-          asks=asks)
+tut.claim("at 70 % autonomy, with and without the VAE, the car stops on a smaller share of the "
+          "cone crashes than of the other crashes",
+          all(v["cone crashes"] < v["other crashes"] for v in asks.values()), asks=asks)
+tut.claim("at 70 % autonomy, with and without the VAE, it stops on a smaller share of the cone "
+          "crashes than a random rule (1 - autonomy)",
+          all(v["cone crashes"] < 1 - v["autonomy"] for v in asks.values()), asks=asks)
