@@ -21,14 +21,13 @@ whose finished prediction files are kept (their own requests and seals decide).
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ppl_ood.experiment.layout import Row, RunLayout, display_name
+from ppl_ood.experiment.layout import Row, RunLayout
 
 if TYPE_CHECKING:
     from ppl_ood.experiment.config import ExperimentConfig
@@ -53,20 +52,17 @@ def _layout(root: Path) -> tuple[RunLayout, dict]:
 
 
 def _arrays_digest(path: Path) -> str:
-    """SHA-256 over a motions file's datasets (names, dtypes, shapes, bytes), not its attributes.
+    """:func:`~ppl_ood.config.arrays_sha256` of a motions file's datasets, not its attributes.
 
     Two runs made at different commits hold the same motions under other ``git_commit``
-    attributes; the datasets say whether the data is the same.
+    attributes (which the file's own seal covers); the datasets say whether the data is the same.
     """
     import h5py
 
-    h = hashlib.sha256()
+    from ppl_ood.config import arrays_sha256
+
     with h5py.File(path, "r") as f:
-        for k in sorted(f.keys()):
-            a = np.ascontiguousarray(f[k][()])
-            h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
-            h.update(a.tobytes())
-    return h.hexdigest()
+        return arrays_sha256({}, {k: f[k][()] for k in f.keys()})
 
 
 def check_pairable(a: Path, b: Path, seed: int) -> dict:
@@ -100,7 +96,11 @@ def check_pairable(a: Path, b: Path, seed: int) -> dict:
         )
     for env in dict.fromkeys((*eb["train_envs"], *eb["test_envs"])):
         fa, fb = la.data_file(env), lb.data_file(env)
-        if not (fa.is_file() and fb.is_file()) or _arrays_digest(fa) != _arrays_digest(fb):
+        if not (fa.is_file() and fb.is_file()):
+            same = False
+        else:  # a run paired with itself reads one set of files: nothing to compare
+            same = fa.resolve() == fb.resolve() or _arrays_digest(fa) == _arrays_digest(fb)
+        if not same:
             raise ValueError(
                 f"runs: the motions of {env!r} differ between {a} and {b} (or one is missing); "
                 "a pairing reads one set of motions"
@@ -191,30 +191,23 @@ def swap_run(
         return write_report(run, latent_map=False)  # the VAE's own run has its map
 
 
-def _row_summary(metrics: dict, eval_set: str, key: str) -> dict:
+def _row_summary(metrics: dict, eval_set: str, row: Row) -> dict:
     """Crashes averted (mean over levels; over the beta >= 0 levels), AUROC, TTC std of a row."""
     s = metrics["sets"][eval_set]
-    table = s["table"]
-    label = display_name(key, {key: _row_of(key)})
-    row = next(r for r in table["rows"] if r["method"] == label)
-    averted = np.asarray(row["averted"], dtype=float)
-    averse = np.asarray(row["below_zero"]) == 0
-    scores = s["scores"][key]
+    table = next(r for r in s["table"]["rows"] if r["method"] == row.label)
+    averted = np.asarray(table["averted"], dtype=float)
+    averse = np.asarray(table["below_zero"]) == 0
+    scores = s["scores"][row.key]
     return {
-        "method": label,
+        "method": row.label,
         "averted": [float(v) for v in averted],
         "beta_nonneg": [bool(v) for v in averse],
         "mean_averted": float(averted.mean()),
         "mean_averted_beta_nonneg": float(averted[averse].mean()) if averse.any() else None,
         "auroc_2s": float(np.mean([sc["auroc_2s"] for sc in scores])),
         "ttc_std_mean": float(np.mean([sc["ttc_std_mean"] for sc in scores])),
-        "beta0_point": row.get("neutral"),
+        "beta0_point": table.get("neutral"),
     }
-
-
-def _row_of(key: str) -> Row:
-    family, _, vae = key.partition("+")
-    return Row(family, "amortized" if vae == "vae" else "none")
 
 
 def swap_study(
@@ -255,8 +248,8 @@ def swap_study(
             for eval_set in metrics["sets"]:
                 rows[eval_set] = {
                     fam: {
-                        "with_vae": _row_summary(metrics, eval_set, f"{fam}+vae"),
-                        "without": _row_summary(metrics, eval_set, fam),
+                        "with_vae": _row_summary(metrics, eval_set, Row(fam, "amortized")),
+                        "without": _row_summary(metrics, eval_set, Row(fam)),
                     }
                     for fam in cfg["families"]
                 }
@@ -383,7 +376,7 @@ def swap_markdown(study: dict) -> list[str]:
             cells.append(
                 " / ".join(f"{_fmt(a['mean_averted'])} · {a['auroc_2s']:.3f}" for a in alone)
             )
-            lines.append(f"| {display_name(fam, {fam: Row(fam)})} | " + " | ".join(cells) + " |")
+            lines.append(f"| {Row(fam).label} | " + " | ".join(cells) + " |")
         side = ("the VAE moves" if abs(eff["vae"]) > abs(eff["predictors"])
                 else "the predictors move")  # fmt: skip
         lines += [
