@@ -329,7 +329,7 @@ def band_gain_intervals(
     """
     import numpy as np
 
-    from ppl_ood.experiment.evaluate import row_curve
+    from ppl_ood.experiment.evaluate import resample_motions, row_curve
 
     keys = sorted({k for pair in pairs.values() for k in pair})
     index = rows[keys[0]]["index"]
@@ -337,15 +337,11 @@ def band_gain_intervals(
         if not np.array_equal(rows[k]["index"], index):
             raise ValueError(f"rows: {k!r} covers other motions than {keys[0]!r}")
     n = len(index)
+    used = {k: rows[k] for k in keys}
 
     def bands(idx: np.ndarray | None) -> dict[str, float]:
-        out = {}
-        for k in keys:
-            r = rows[k]
-            if idx is not None:
-                r = {a: v[idx] for a, v in r.items() if isinstance(v, np.ndarray) and len(v) == n}
-            out[k] = band(row_curve(k, r, rules))
-        return out
+        drawn = used if idx is None else resample_motions(used, idx)
+        return {k: band(row_curve(k, drawn[k], rules)) for k in keys}
 
     full = bands(None)
     rng = np.random.default_rng(seed)

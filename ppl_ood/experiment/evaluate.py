@@ -172,7 +172,13 @@ def _curve_of(
     )
 
 
-def _resample(rows: dict[str, dict], idx: np.ndarray) -> dict[str, dict]:
+def resample_motions(rows: dict[str, dict], idx: np.ndarray) -> dict[str, dict]:
+    """The rows on the motions ``idx`` (a bootstrap draw): every per-motion array indexed alike.
+
+    The one resampling of the project's paired bootstraps over test motions
+    (:func:`motion_intervals`, :func:`ppl_ood.tutorial.band_gain_intervals`): the same motions
+    for every row, since the rows were evaluated on the same motions.
+    """
     out = {}
     for row, r in rows.items():
         m = len(r["index"])
@@ -201,7 +207,7 @@ def motion_intervals(
     need = ("deterministic", NLL_ROW) if row == DET_NLL else (row,)
     used = {k: rows[k] for k in need if k in rows}  # resample only what the curve reads
     for _ in range(n_boot):
-        sub = _resample(used, rng.integers(0, n, n))
+        sub = resample_motions(used, rng.integers(0, n, n))
         try:
             cv = _curve_of(row, sub, betas, rules)
         except ValueError:

@@ -21,6 +21,7 @@ whose finished prediction files are kept (their own requests and seals decide).
 
 from __future__ import annotations
 
+import functools
 import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -41,14 +42,12 @@ STUDY_FILE = "swap.json"
 
 
 def _layout(root: Path) -> tuple[RunLayout, dict]:
-    conf_path = Path(root) / "config.json"
-    if not conf_path.is_file():
+    root = Path(root)
+    if not (root / "config.json").is_file():
         raise ValueError(f"runs: {root} holds no run of `ppl-ood reproduce` (no config.json)")
-    import json
-
-    exp = json.loads(conf_path.read_text(encoding="utf-8")).get("experiment") or {}
-    layout = RunLayout(Path(root), exp.get("scenario", ""), tuple(exp.get("train_envs", ())))
-    return layout, layout.read_config()  # the sealed read: refuses an edited config
+    conf = RunLayout(root, "", ()).read_config()  # the sealed read: refuses an edited config
+    exp = conf["experiment"]
+    return RunLayout(root, exp.get("scenario", ""), tuple(exp.get("train_envs", ()))), conf
 
 
 def _arrays_digest(path: Path) -> str:
@@ -56,7 +55,15 @@ def _arrays_digest(path: Path) -> str:
 
     Two runs made at different commits hold the same motions under other ``git_commit``
     attributes (which the file's own seal covers); the datasets say whether the data is the same.
+    A file is hashed once per process while its size and modification time stay the same (a
+    study checks each pair of runs in two crossed pairings).
     """
+    st = Path(path).stat()
+    return _digest_of(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=256)
+def _digest_of(path: str, size: int, mtime_ns: int) -> str:
     import h5py
 
     from ppl_ood.config import arrays_sha256
