@@ -459,9 +459,28 @@ def _scale_from_env() -> str:
     return scale
 
 
+def repository_root() -> Path | None:
+    """The checkout this package was installed from (``pip install -e``), or None.
+
+    The tutorial's cache and chapters are anchored there, so a notebook opened from
+    ``tutorials/`` or ``runs/tutorial/notebooks/`` reads the same cached run as ``make tutorial``
+    started at the top; an installed copy without the checkout falls back to the current folder.
+    """
+    root = Path(__file__).resolve().parents[1]
+    return root if (root / "pyproject.toml").is_file() and (root / "tutorials").is_dir() else None
+
+
+def _anchored(relative: str) -> Path:
+    root = repository_root()
+    return root / relative if root is not None else Path(relative)
+
+
 def default_root(scale: str) -> Path:
-    """The cache folder of a scale: ``runs/tutorial`` (full) or ``runs/tutorial-tiny``."""
-    return Path("runs/tutorial" if scale == "full" else "runs/tutorial-tiny")
+    """The cache folder of a scale: ``runs/tutorial`` (full) or ``runs/tutorial-tiny``.
+
+    Under the repository root (:func:`repository_root`) when the package is a checkout's.
+    """
+    return _anchored("runs/tutorial" if scale == "full" else "runs/tutorial-tiny")
 
 
 def chapter(name: str) -> Tutorial:
@@ -484,14 +503,16 @@ def chapter(name: str) -> Tutorial:
     return tut
 
 
-def chapter_files(folder: str | Path = "tutorials") -> list[Path]:
+def chapter_files(folder: str | Path | None = None) -> list[Path]:
     """The chapter files of ``folder`` in the order of :data:`CHAPTERS`.
+
+    ``folder`` defaults to the checkout's ``tutorials/`` (:func:`repository_root`).
 
     Raises:
         ValueError: When a chapter file is not listed in :data:`CHAPTERS`, or a listed one is
             missing (the message names them).
     """
-    folder = Path(folder)
+    folder = Path(folder) if folder is not None else _anchored("tutorials")
     found = sorted(p.stem for p in folder.glob("[0-9][0-9]_*.py"))
     unlisted = [f for f in found if f not in CHAPTERS]
     missing = [c for c in CHAPTERS if c not in found]
@@ -506,7 +527,7 @@ def chapter_files(folder: str | Path = "tutorials") -> list[Path]:
 def run_chapters(
     scale: str = "full",
     root: str | Path | None = None,
-    folder: str | Path = "tutorials",
+    folder: str | Path | None = None,
     only: list[str] | None = None,
 ) -> dict:
     """Run the chapters in order in this process; record seconds and claims per chapter.
@@ -514,7 +535,7 @@ def run_chapters(
     Args:
         scale: ``full`` or ``tiny``.
         root: The cache folder (default :func:`default_root`).
-        folder: The chapters' folder.
+        folder: The chapters' folder (default the checkout's ``tutorials/``).
         only: Chapter names (or their number prefixes, ``"05"``) to run; None runs all.
 
     Returns:
@@ -571,20 +592,20 @@ def run_chapters(
 
 
 def notebooks(
-    out: str | Path = "runs/tutorial/notebooks",
-    folder: str | Path = "tutorials",
+    out: str | Path | None = None,
+    folder: str | Path | None = None,
     execute: bool = True,
     timeout: int = 900,
 ) -> list[Path]:
     """Render every chapter to a notebook (jupytext) and run it (nbclient), at the full scale.
 
     Needs the ``tutorial`` extra (``pip install -e ".[tutorial]"``: jupytext, nbclient,
-    ipykernel). The kernels run in the current folder, so they share the cached run of
-    ``runs/tutorial`` with ``make tutorial``.
+    ipykernel). The kernels run in the repository root (:func:`repository_root`, else the
+    current folder), so they share the cached run of ``runs/tutorial`` with ``make tutorial``.
 
     Args:
-        out: Folder of the ``.ipynb`` files.
-        folder: The chapters' folder.
+        out: Folder of the ``.ipynb`` files (default ``runs/tutorial/notebooks``, anchored).
+        folder: The chapters' folder (default the checkout's ``tutorials/``).
         execute: Run each notebook (else only convert).
         timeout: Seconds a cell may take.
 
@@ -601,8 +622,9 @@ def notebooks(
         ) from None
     from ppl_ood.atomic import write_text_atomic
 
-    out = Path(out)
+    out = Path(out) if out is not None else _anchored("runs/tutorial/notebooks")
     out.mkdir(parents=True, exist_ok=True)
+    cwd = repository_root() or Path.cwd()
     written = []
     with _environment(**{ENV_SCALE: "full"}):  # the kernels inherit it
         for path in chapter_files(folder):
@@ -610,7 +632,7 @@ def notebooks(
             if execute:
                 print(f"running {path.stem} ...", flush=True)
                 NotebookClient(nb, timeout=timeout, kernel_name="python3",
-                               resources={"metadata": {"path": str(Path.cwd())}}).execute()
+                               resources={"metadata": {"path": str(cwd)}}).execute()
             target = out / f"{path.stem}.ipynb"
             write_text_atomic(target, jupytext.writes(nb, fmt="ipynb"))
             written.append(target)
@@ -633,8 +655,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ppl_ood.tutorial", description=__doc__)
     ap.add_argument("--scale", default="full", choices=SCALES)
     ap.add_argument("--only", nargs="*", default=None, help="chapter names or number prefixes")
-    ap.add_argument("--dir", default=None, help="cache folder (default runs/tutorial)")
-    ap.add_argument("--chapters", default="tutorials", help="the chapters' folder")
+    ap.add_argument("--dir", default=None,
+                    help="cache folder (default the checkout's runs/tutorial)")
+    ap.add_argument("--chapters", default=None,
+                    help="the chapters' folder (default the checkout's tutorials/)")
     ap.add_argument("--prepare", action="store_true", help="only build the cached run")
     ap.add_argument("--summary", default=None, metavar="JSON",
                     help="print the table of a tutorial.json record instead")

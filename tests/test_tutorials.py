@@ -23,6 +23,7 @@ from ppl_ood.tutorial import (
     band_gain_intervals,
     chapter,
     chapter_files,
+    default_root,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,6 +35,13 @@ def test_every_chapter_file_is_listed_in_order():
     assert [f.stem for f in files] == list(CHAPTERS)
     on_disk = sorted(p.stem for p in FOLDER.glob("[0-9][0-9]_*.py"))
     assert on_disk == sorted(CHAPTERS)
+
+
+def test_the_cache_and_chapters_are_anchored_to_the_checkout(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # e.g. a notebook opened from tutorials/
+    assert default_root("full") == ROOT / "runs" / "tutorial"
+    assert default_root("tiny") == ROOT / "runs" / "tutorial-tiny"
+    assert chapter_files()[0] == FOLDER / f"{CHAPTERS[0]}.py"
 
 
 def test_an_unlisted_or_missing_chapter_is_an_error(tmp_path):
