@@ -55,6 +55,9 @@ __all__ = [
     "notebooks",
     "prepare",
     "run_chapters",
+    "run_seeds",
+    "seeds_markdown",
+    "seeds_record",
     "source_of",
     "summary_markdown",
 ]
@@ -92,10 +95,15 @@ TINY: dict[str, Any] = {
 
 ENV_SCALE = "PPL_OOD_TUTORIAL_SCALE"
 ENV_DIR = "PPL_OOD_TUTORIAL_DIR"
-#: The experiment and preset the tutorial's run is.
-#: The dense variant of textures (40-50 % of motions crash within 2 s): the environments the
-#: chapters' text and claims were written and checked in (docs/tutorial.md).
-EXPERIMENT, PRESET = "textures_dense", "tutorial"
+ENV_SEED = "PPL_OOD_TUTORIAL_SEED"
+ENV_STRICT = "PPL_OOD_TUTORIAL_STRICT"
+#: The training seeds of the claim record (``python -m ppl_ood.tutorial --seeds 0 1 2``): a
+#: claim of the text is kept only if it holds on every one (docs/tutorial.md).
+RECORD_SEEDS = (0, 1, 2)
+#: The experiment and preset the tutorial's run is: textures in the paper's regime (10-20 % of
+#: motions crash within 2 s; docs/data.md), the environments of the project's results pages.
+#: (Until 2026-12-24 it was ``textures_dense``, 38-50 % crashes.)
+EXPERIMENT, PRESET = "textures", "tutorial"
 
 
 class ClaimFailed(AssertionError):
@@ -110,12 +118,19 @@ class Tutorial:
         name: The chapter (its file stem).
         scale: ``full`` or ``tiny``.
         root: The cache folder (``runs/tutorial`` by default).
+        seed: The training seed of the models the chapter reads and trains (0 by default;
+            ``PPL_OOD_TUTORIAL_SEED``). The cached run holds every seed asked for; a chapter's
+            own models and figures of seed K > 0 go under ``root/seed_K/``.
+        strict: Whether a claim that does not hold stops the chapter (the full scale's default;
+            the claim record over seeds runs with it off, to see every claim on every seed).
         claims: The claims stated so far: text, values, whether they hold.
     """
 
     name: str
     scale: str
     root: Path
+    seed: int = 0
+    strict: bool = True
     claims: list[dict] = field(default_factory=list)
     _run: Any = None
 
@@ -127,6 +142,19 @@ class Tutorial:
     def pick(self, full: Any, tiny: Any) -> Any:
         """``full`` at the full scale, ``tiny`` at the tiny one (sizes of a chapter's own work)."""
         return full if self.full else tiny
+
+    @property
+    def work_dir(self) -> Path:
+        """Where this seed's own models, figures and record go: ``root`` or ``root/seed_K``."""
+        return self.root if self.seed == 0 else self.root / f"seed_{self.seed}"
+
+    def checkpoint(self, model: str) -> Path:
+        """The cached run's checkpoint of ``model`` (``vae``, a family) at this seed."""
+        return self.run().checkpoint(self.seed, model)
+
+    def eval_indices(self, eval_set: str) -> tuple[list[str], list[int]]:
+        """The files and motion indices of an evaluated set at this seed (the run's own)."""
+        return self.run().eval_indices(eval_set, self.seed)
 
     def config(self):
         """The experiment config of the tutorial's run at this scale."""
@@ -154,15 +182,15 @@ class Tutorial:
         import subprocess
 
         run = self._run_folder()
-        if not _prepared(run):
+        if not _prepared(run, self.seed):
             cmd = [sys.executable, "-m", "ppl_ood.tutorial", "--prepare", "--scale", self.scale,
-                   "--dir", str(self.root)]  # fmt: skip
+                   "--dir", str(self.root), "--seed", str(self.seed)]  # fmt: skip
             subprocess.run(cmd, check=True)
         self._run = run
         return run
 
     def predictions(self, eval_set: str, family: str, encoder: str = "none") -> dict:
-        """The stored predictions of one row on one evaluated set (seed 0).
+        """The stored predictions of one row on one evaluated set (at this seed).
 
         Returns:
             ``ttc_mean``, ``ttc_std`` (N,), ``mean_probs``, ``collided`` (N, 16), ``index`` (N,)
@@ -171,14 +199,14 @@ class Tutorial:
         from ppl_ood.experiment import Row
         from ppl_ood.experiment.tasks import read_result
 
-        return read_result(self.run().prediction(0, eval_set, Row(family, encoder)))
+        return read_result(self.run().prediction(self.seed, eval_set, Row(family, encoder)))
 
     def nll(self, eval_set: str) -> dict:
         """The VAE's NLL of every evaluated image of ``eval_set`` (``nll`` (N,), nats per image)."""
         from ppl_ood.experiment.layout import NLL_ROW
         from ppl_ood.experiment.tasks import read_result
 
-        return read_result(self.run().prediction(0, eval_set, NLL_ROW))
+        return read_result(self.run().prediction(self.seed, eval_set, NLL_ROW))
 
     def curves(self, eval_set: str) -> dict:
         """Label -> crashes-averted curve of every row of the run and of NLL on ``eval_set``.
@@ -195,8 +223,9 @@ class Tutorial:
         run = self.run()
         rules, rows = row_rules(run), run.row_map()
         return {
-            display_name(key, rows): row_curve(key, read_result(run.prediction(0, eval_set, key)),
-                                               rules)
+            display_name(key, rows): row_curve(
+                key, read_result(run.prediction(self.seed, eval_set, key)), rules
+            )
             for key in [*(row.key for row in run.rows()), NLL_ROW]
         }  # fmt: skip
 
@@ -230,7 +259,7 @@ class Tutorial:
 
         run = self.run()
         keys = sorted({k for pair in pairs.values() for k in pair})
-        rows = {k: read_result(run.prediction(0, eval_set, k)) for k in keys}
+        rows = {k: read_result(run.prediction(self.seed, eval_set, k)) for k in keys}
         n = self.pick(N_BOOT, 20) if n_boot is None else n_boot
         return band_gain_intervals(rows, row_rules(run), pairs, n_boot=n)
 
@@ -250,20 +279,20 @@ class Tutorial:
             ``holds``.
 
         Raises:
-            ClaimFailed: At the full scale, when the claim does not hold.
+            ClaimFailed: At the full scale (when :attr:`strict`), when the claim does not hold.
         """
         holds = bool(holds)
         shown = {k: _plain(v) for k, v in values.items()}
         self.claims.append({"claim": text, "holds": holds, "values": shown})
         mark = "holds" if holds else ("DOES NOT HOLD" if self.full else "not met (tiny scale)")
         print(f"[claim {mark}] {text}  {json.dumps(shown)}", flush=True)
-        if self.full and not holds:
+        if self.full and self.strict and not holds:
             raise ClaimFailed(f"{self.name}: {text} does not hold: {shown}")
         return holds
 
     def figure_path(self, name: str) -> Path:
-        """Where the figure ``name`` of this chapter is saved (a PNG)."""
-        return self.root / "figures" / self.name / f"{name}.png"
+        """Where the figure ``name`` of this chapter is saved (a PNG), under :attr:`work_dir`."""
+        return self.work_dir / "figures" / self.name / f"{name}.png"
 
     def show(self, fig, name: str) -> Path:
         """Save ``fig`` under the chapter's figure folder; show it inline in a notebook."""
@@ -406,17 +435,17 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def _prepared(run) -> bool:
-    """Whether every stage of the tutorial's run is finished (``config.json`` lists seed 0)."""
+def _prepared(run, seed: int = 0) -> bool:
+    """Whether every stage of the tutorial's run is finished for ``seed`` (``config.json``)."""
     path = run.root / "config.json"
     try:
-        return 0 in json.loads(path.read_text()).get("seeds", [])
+        return seed in json.loads(path.read_text()).get("seeds", [])
     except (OSError, json.JSONDecodeError):
         return False
 
 
-def prepare(scale: str = "full", root: str | Path | None = None) -> Path:
-    """Generate, train and predict the tutorial's run (each stage skips what is done).
+def prepare(scale: str = "full", root: str | Path | None = None, seed: int = 0) -> Path:
+    """Generate, train and predict the tutorial's run for ``seed`` (each stage skips what is done).
 
     Returns:
         The run folder.
@@ -428,9 +457,9 @@ def prepare(scale: str = "full", root: str | Path | None = None) -> Path:
     with output_lock(run.root, "--dir", "the tutorial"):
         run.write_config()
         run.data()
-        run.train(0)
-        run.predict(0)
-        run.mark_done(0)
+        run.train(seed)
+        run.predict(seed)
+        run.mark_done(seed)
     return run.root
 
 
@@ -457,6 +486,13 @@ def _scale_from_env() -> str:
     if scale not in SCALES:
         raise ValueError(f"{ENV_SCALE}={scale!r}: use one of {', '.join(SCALES)}")
     return scale
+
+
+def _seed_from_env() -> int:
+    raw = os.environ.get(ENV_SEED, "0")
+    if not raw.isdigit() or int(raw) > 10_000:
+        raise ValueError(f"{ENV_SEED}={raw!r}: use a training seed 0..10000 (e.g. 1)")
+    return int(raw)
 
 
 def repository_root() -> Path | None:
@@ -486,9 +522,11 @@ def default_root(scale: str) -> Path:
 def chapter(name: str) -> Tutorial:
     """The handle of chapter ``name`` (call it first in a chapter).
 
-    The scale and the cache folder come from ``PPL_OOD_TUTORIAL_SCALE`` and
-    ``PPL_OOD_TUTORIAL_DIR`` (defaults: ``full``, ``runs/tutorial``). Pyro's parameter store is
-    cleared, so chapters run one after the other in a process do not share parameters.
+    The scale, the cache folder and the seed come from ``PPL_OOD_TUTORIAL_SCALE``,
+    ``PPL_OOD_TUTORIAL_DIR`` and ``PPL_OOD_TUTORIAL_SEED`` (defaults: ``full``, the checkout's
+    ``runs/tutorial``, 0); ``PPL_OOD_TUTORIAL_STRICT=0`` records failed claims without stopping.
+    Pyro's parameter store is cleared, so chapters run one after the other in a process do not
+    share parameters.
     """
     import pyro
 
@@ -497,8 +535,9 @@ def chapter(name: str) -> Tutorial:
         raise ValueError(f"chapter: {name!r} is not in ppl_ood.tutorial.CHAPTERS; list it there")
     scale = _scale_from_env()
     root = Path(os.environ.get(ENV_DIR) or default_root(scale))
+    strict = os.environ.get(ENV_STRICT, "1") != "0"
     pyro.clear_param_store()
-    tut = Tutorial(name, scale, root)
+    tut = Tutorial(name, scale, root, seed=_seed_from_env(), strict=strict)
     _CURRENT["last"] = tut
     return tut
 
@@ -529,6 +568,8 @@ def run_chapters(
     root: str | Path | None = None,
     folder: str | Path | None = None,
     only: list[str] | None = None,
+    seed: int = 0,
+    strict: bool = True,
 ) -> dict:
     """Run the chapters in order in this process; record seconds and claims per chapter.
 
@@ -537,9 +578,12 @@ def run_chapters(
         root: The cache folder (default :func:`default_root`).
         folder: The chapters' folder (default the checkout's ``tutorials/``).
         only: Chapter names (or their number prefixes, ``"05"``) to run; None runs all.
+        seed: The training seed of the models (:attr:`Tutorial.seed`).
+        strict: Stop at the first claim that fails (at the full scale); else record it and go on.
 
     Returns:
-        The record written to ``ROOT/tutorial.json``: per chapter its seconds and claims.
+        The record written to ``tutorial.json`` under the seed's folder
+        (:attr:`Tutorial.work_dir`): per chapter its seconds and claims.
 
     Raises:
         ClaimFailed: When a claim fails at the full scale (the record so far is written).
@@ -554,18 +598,22 @@ def run_chapters(
         if unknown:
             raise ValueError(f"only (--only): no chapter {unknown}; chapters: {list(CHAPTERS)}")
         files = [f for f in files if any(f.stem.startswith(o) for o in only)]
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= 10_000:
+        raise ValueError(f"seed (--seed): use a training seed 0..10000, got {seed!r}")
     root = Path(root) if root is not None else default_root(scale)
-    record_path = root / "tutorial.json"
-    record: dict = {"scale": scale, "chapters": {}}
+    record_path = Tutorial("record", scale, root, seed=seed).work_dir / "tutorial.json"
+    record: dict = {"scale": scale, "seed": seed, "chapters": {}}
     if record_path.is_file():
         try:
             prev = json.loads(record_path.read_text())
-            if prev.get("scale") == scale:
+            if prev.get("scale") == scale and prev.get("seed", 0) == seed:
                 record["chapters"] = dict(prev.get("chapters", {}))
         except (OSError, json.JSONDecodeError):
             pass  # a damaged record is rewritten
     t_all = time.perf_counter()
-    with _environment(**{ENV_SCALE: scale, ENV_DIR: str(root)}):
+    env = {ENV_SCALE: scale, ENV_DIR: str(root), ENV_SEED: str(seed),
+           ENV_STRICT: "1" if strict else "0"}  # fmt: skip
+    with _environment(**env):
         for path in files:
             print(f"\n=== {path.stem} ===", flush=True)
             _CURRENT.pop("last", None)
@@ -583,7 +631,7 @@ def run_chapters(
                 "failed": str(failed) if failed else None,
             }
             record["seconds"] = round(time.perf_counter() - t_all, 1)
-            root.mkdir(parents=True, exist_ok=True)
+            record_path.parent.mkdir(parents=True, exist_ok=True)
             write_json_atomic(record_path, record)
             print(f"=== {path.stem}: {seconds:.1f} s ===", flush=True)
             if failed is not None:
@@ -639,6 +687,72 @@ def notebooks(
     return written
 
 
+def seeds_record(records: dict[int, dict]) -> dict:
+    """One claim record over training seeds: per chapter and claim, whether it held on each.
+
+    Args:
+        records: Seed -> that seed's ``tutorial.json`` record (:func:`run_chapters`).
+
+    Returns:
+        ``{"scale", "seeds", "chapters": {name: [{"claim", "held": {seed: bool},
+        "values": {seed: values}}]}, "all_held"}``; a claim a seed did not state counts as not
+        held there.
+    """
+    seeds = sorted(records)
+    scales = {records[k].get("scale") for k in seeds}
+    if len(scales) != 1:
+        raise ValueError(f"records: of different scales {sorted(map(str, scales))}")
+    chapters: dict[str, list[dict]] = {}
+    for k in seeds:
+        for name, c in records[k]["chapters"].items():
+            claims = chapters.setdefault(name, [])
+            for cl in c["claims"]:
+                entry = next((e for e in claims if e["claim"] == cl["claim"]), None)
+                if entry is None:
+                    entry = {"claim": cl["claim"], "held": {}, "values": {}}
+                    claims.append(entry)
+                entry["held"][str(k)] = bool(cl["holds"]) and entry["held"].get(str(k), True)
+                entry["values"][str(k)] = cl["values"]
+    for claims in chapters.values():
+        for e in claims:
+            e["held"] = {str(k): e["held"].get(str(k), False) for k in seeds}
+    every = all(all(e["held"].values()) for cl in chapters.values() for e in cl)
+    return {"scale": scales.pop(), "seeds": seeds, "chapters": chapters, "all_held": every}
+
+
+def seeds_markdown(record: dict) -> str:
+    """The table of a claim record over seeds: per chapter, claims held on every seed."""
+    seeds = record["seeds"]
+    lines = [f"| chapter | claims | held on every seed ({', '.join(map(str, seeds))}) | "
+             "not held on some seed |", "|:--|--:|--:|:--|"]  # fmt: skip
+    for name, claims in record["chapters"].items():
+        held = [e for e in claims if all(e["held"].values())]
+        failed = [f"{e['claim']} (seeds {', '.join(k for k, v in e['held'].items() if not v)})"
+                  for e in claims if not all(e["held"].values())]  # fmt: skip
+        lines.append(f"| {name} | {len(claims)} | {len(held)} | {'; '.join(failed) or '–'} |")
+    return "\n".join(lines)
+
+
+def run_seeds(
+    seeds: list[int], scale: str = "full", root: str | Path | None = None,
+    folder: str | Path | None = None, only: list[str] | None = None,
+) -> dict:  # fmt: skip
+    """Run the chapters once per training seed (claims recorded, not stopping); combine them.
+
+    Each seed's cached run is prepared (trained and predicted) by the first chapter that needs
+    it. The combined record (:func:`seeds_record`) is written to ``ROOT/claims_seeds.json``.
+    """
+    from ppl_ood.atomic import write_json_atomic
+
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds (--seeds): give distinct training seeds, got {seeds}")
+    root = Path(root) if root is not None else default_root(scale)
+    records = {k: run_chapters(scale, root, folder, only, seed=k, strict=False) for k in seeds}
+    combined = seeds_record(records)
+    write_json_atomic(root / "claims_seeds.json", combined)
+    return combined
+
+
 def summary_markdown(record: dict) -> str:
     """The per-chapter table (seconds, claims held / stated) of a ``tutorial.json`` record."""
     lines = ["| chapter | seconds | claims (held / stated) |", "|:--|--:|--:|"]
@@ -660,6 +774,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chapters", default=None,
                     help="the chapters' folder (default the checkout's tutorials/)")
     ap.add_argument("--prepare", action="store_true", help="only build the cached run")
+    ap.add_argument("--seed", type=int, default=0, help="training seed of the models (default 0)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None, metavar="K",
+                    help="run every chapter once per seed, claims recorded, not stopping; "
+                         "writes claims_seeds.json (exit 1 if a claim fails on a seed)")
+    ap.add_argument("--seeds-summary", default=None, metavar="JSON",
+                    help="print the table of a claims_seeds.json record instead")
     ap.add_argument("--summary", default=None, metavar="JSON",
                     help="print the table of a tutorial.json record instead")
     ap.add_argument("--notebooks", default=None, metavar="OUT",
@@ -668,9 +788,20 @@ def main(argv: list[str] | None = None) -> int:
     if a.summary:
         print(summary_markdown(json.loads(Path(a.summary).read_text())))
         return 0
-    if a.prepare:
-        print(f"tutorial: run folder {prepare(a.scale, a.dir)}")
+    if a.seeds_summary:
+        print(seeds_markdown(json.loads(Path(a.seeds_summary).read_text())))
         return 0
+    if a.prepare:
+        print(f"tutorial: run folder {prepare(a.scale, a.dir, a.seed)}")
+        return 0
+    if a.seeds:
+        try:
+            combined = run_seeds(a.seeds, a.scale, a.dir, a.chapters, a.only)
+        except ValueError as e:
+            print(f"tutorial: {e}", file=sys.stderr)
+            return 2
+        print("\n" + seeds_markdown(combined))
+        return 0 if combined["all_held"] else 1
     if a.notebooks:
         try:
             for path in notebooks(a.notebooks, a.chapters):
@@ -680,7 +811,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return 0
     try:
-        record = run_chapters(a.scale, a.dir, a.chapters, a.only)
+        record = run_chapters(a.scale, a.dir, a.chapters, a.only, seed=a.seed)
     except ClaimFailed as e:
         print(f"tutorial: a claim failed: {e}", file=sys.stderr)
         return 1

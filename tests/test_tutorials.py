@@ -24,6 +24,8 @@ from ppl_ood.tutorial import (
     chapter,
     chapter_files,
     default_root,
+    seeds_markdown,
+    seeds_record,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,11 +78,42 @@ def test_claims_stop_at_full_scale_and_are_recorded_at_tiny(tmp_path):
     assert tiny.claims == [{"claim": "fails", "holds": False, "values": {"x": 2.0}}]
 
 
+def test_a_claim_of_a_non_strict_full_run_is_recorded_not_raised(tmp_path):
+    lax = Tutorial("01_task_and_data", "full", tmp_path, seed=2, strict=False)
+    assert lax.claim("fails", False, x=2.0) is False and lax.claims[0]["holds"] is False
+    assert lax.work_dir == tmp_path / "seed_2"  # a seed's own models and figures
+    assert Tutorial("01_task_and_data", "full", tmp_path).work_dir == tmp_path
+
+
+def test_the_seeds_record_keeps_a_claim_only_where_every_seed_held_it():
+    def rec(held_b, with_c=True):
+        claims = [{"claim": "a", "holds": True, "values": {"v": 1}},
+                  {"claim": "b", "holds": held_b, "values": {"v": 2}}]
+        if with_c:
+            claims.append({"claim": "c", "holds": True, "values": {}})
+        return {"scale": "full", "chapters": {"01_task_and_data": {"claims": claims}}}
+
+    out = seeds_record({0: rec(True), 1: rec(False), 2: rec(True, with_c=False)})
+    claims = {e["claim"]: e["held"] for e in out["chapters"]["01_task_and_data"]}
+    assert claims == {"a": {"0": True, "1": True, "2": True},
+                      "b": {"0": True, "1": False, "2": True},
+                      "c": {"0": True, "1": True, "2": False}}  # not stated on seed 2
+    assert out["seeds"] == [0, 1, 2] and out["all_held"] is False
+    table = seeds_markdown(out)
+    assert "| 01_task_and_data | 3 | 1 | b (seeds 1); c (seeds 2) |" in table
+    with pytest.raises(ValueError, match="different scales"):
+        seeds_record({0: rec(True), 1: dict(rec(True), scale="tiny")})
+
+
 def test_chapter_names_and_scales_are_checked(monkeypatch):
     with pytest.raises(ValueError, match="not in ppl_ood.tutorial.CHAPTERS"):
         chapter("99_nothing")
     monkeypatch.setenv("PPL_OOD_TUTORIAL_SCALE", "huge")
     with pytest.raises(ValueError, match="PPL_OOD_TUTORIAL_SCALE='huge'"):
+        chapter("01_task_and_data")
+    monkeypatch.setenv("PPL_OOD_TUTORIAL_SCALE", "tiny")
+    monkeypatch.setenv("PPL_OOD_TUTORIAL_SEED", "-1")
+    with pytest.raises(ValueError, match="PPL_OOD_TUTORIAL_SEED='-1'"):
         chapter("01_task_and_data")
 
 
@@ -99,6 +132,24 @@ def test_every_chapter_runs_at_the_tiny_scale(tmp_path):
     figures = {p.parent.name for p in (root / "figures").rglob("*.png")}
     assert {"01_task_and_data", "05_joint_model", "07_risk_averse"} <= figures
     assert "| all |" in done.stdout  # the per-chapter summary
+
+
+def test_the_claim_record_over_seeds_runs_each_seed_and_combines_them(tmp_path):
+    """``--seeds``: a chapter per training seed into one record; seed 1 trains its own models."""
+    root = tmp_path / "tutorial"
+    cmd = [sys.executable, "-m", "ppl_ood.tutorial", "--scale", "tiny", "--dir", str(root),
+           "--seeds", "0", "1", "--only", "05"]  # fmt: skip
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    # at the tiny scale claims need not hold: exit 0 (all held) or 1 (some did not), not 2
+    assert done.returncode in (0, 1), done.stdout[-3000:] + done.stderr[-3000:]
+    record = json.loads((root / "claims_seeds.json").read_text())
+    assert record["seeds"] == [0, 1] and list(record["chapters"]) == ["05_joint_model"]
+    for e in record["chapters"]["05_joint_model"]:
+        assert set(e["held"]) == {"0", "1"}
+    seeds = json.loads((root / "textures" / "config.json").read_text())["seeds"]
+    assert sorted(seeds) == [0, 1]
+    assert (root / "seed_1" / "tutorial.json").is_file()
+    assert (root / "seed_1" / "figures" / "05_joint_model").is_dir()
 
 
 def _rows(n=200, seed=0):

@@ -54,13 +54,13 @@ print(inspect.getsource(joint_model))
 
 # %%
 run = tut.run()
-vae = load_vae(run.checkpoint(0, "vae"))
-fam = load_family(run.checkpoint(0, "bootstrap"))
+vae = load_vae(tut.checkpoint("vae"))
+fam = load_family(tut.checkpoint("bootstrap"))
 S = run.cfg.samples
 picks = {"familiar": TRAIN_SET, "unfamiliar": "test_dark_ceiling"}
 motion = {}
 for name, s in picks.items():
-    files, idx = run.eval_indices(s, 0)
+    files, idx = tut.eval_indices(s)
     r = read_rows(files, idx[:1])
     motion[name] = (images_from_uint8(r["images"]), torch.as_tensor(r["actions"]))
 
@@ -98,7 +98,7 @@ tut.show(fig, "x_star_and_analogues")
 # below 2 s.
 
 # %%
-res = {name: posterior_predictive(vae, fam, x, a, num_samples=S, seed=0)
+res = {name: posterior_predictive(vae, fam, x, a, num_samples=S, seed=tut.seed)
        for name, (x, a) in motion.items()}
 for name, r in res.items():
     tut.show(curve_fan_figure(r.probs[:, 0].numpy(), title=f"{name}: {S} sampled curves"),

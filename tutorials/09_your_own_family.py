@@ -82,20 +82,20 @@ tut.claim("it passes the contract kit (ppl_ood.testing.check_family)", failure i
 
 # %%
 run = tut.run()
-out = tut.root / "noisy_map"
-fam = build_model("noisy_map", seed=0, options={"sigma": 0.1})
-cfg = TrainConfig(epochs=tut.pick(4, 1), batch_size=64, seed=0, progress=False)
+out = tut.work_dir / "noisy_map"
+fam = build_model("noisy_map", seed=tut.seed, options={"sigma": 0.1})
+cfg = TrainConfig(epochs=tut.pick(4, 1), batch_size=64, seed=tut.seed, progress=False)
 train_from_files(fam, run.train_files(), out, cfg, val_fraction=run.cfg.val_fraction,
                  restart_on_mismatch=True)
-vae = load_vae(run.checkpoint(0, "vae"))
+vae = load_vae(tut.checkpoint("vae"))
 stats = {}
 for s in (TRAIN_SET, "test_all"):
-    files, idx = run.eval_indices(s, 0)
+    files, idx = tut.eval_indices(s)
     r = read_rows(files, idx)
     for enc in ("none", "amortized"):
         pred = predict_motions(vae if enc == "amortized" else None, fam,
                                images_from_uint8(r["images"]), torch.as_tensor(r["actions"]),
-                               encoder=enc, num_samples=run.cfg.samples, seed=0)
+                               encoder=enc, num_samples=run.cfg.samples, seed=tut.seed)
         stats[(s, enc)] = float(np.median(pred.ttc_std))
         tut.say(f"noisy_map, {s:>8}, encoder {enc:>9}: median TTC std {stats[(s, enc)]:.3f} s")
 tut.claim("its TTC std is above 0 without the VAE (the weight noise alone gives a spread)",

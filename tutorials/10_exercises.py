@@ -38,9 +38,9 @@ from ppl_ood.workflow import build_model, read_rows, train_from_files
 
 tut = chapter("10_exercises")
 run = tut.run()
-vae = load_vae(run.checkpoint(0, "vae"))
+vae = load_vae(tut.checkpoint("vae"))
 S = run.cfg.samples
-files, idx = run.eval_indices("test_dark_ceiling", 0)
+files, idx = tut.eval_indices("test_dark_ceiling")
 dark = read_rows(files, idx[: tut.pick(150, 12)])
 x_dark, a_dark = images_from_uint8(dark["images"]), torch.as_tensor(dark["actions"])
 
@@ -66,8 +66,8 @@ tut.say(f"the random rule averts {RANDOM:.1f} % of the crashes on the mean over 
 # `ppl_ood.evaluation.ttc.TTCMethod`.)
 
 # %%
-boot = load_family(run.checkpoint(0, "bootstrap"))
-ttc = {m: predict_motions(vae, boot, x_dark, a_dark, num_samples=S, ttc=m, seed=0)
+boot = load_family(tut.checkpoint("bootstrap"))
+ttc = {m: predict_motions(vae, boot, x_dark, a_dark, num_samples=S, ttc=m, seed=tut.seed)
        for m in ("expected", "sampled", "threshold")}
 for m, p in ttc.items():
     tut.say(f"ttc={m:>9}: median TTC std {np.median(p.ttc_std):.3f} s, crashes averted "
@@ -86,8 +86,8 @@ tut.claim("the sampled TTC spreads most (it adds the coin flip of each curve to 
 # crashes under the dark ceiling? (Chapter 4 measures the first on its own motions.)
 
 # %%
-det = load_family(run.checkpoint(0, "deterministic"))
-dec = {d: predict_motions(vae, det, x_dark, a_dark, num_samples=S, decode=d, seed=0)
+det = load_family(tut.checkpoint("deterministic"))
+dec = {d: predict_motions(vae, det, x_dark, a_dark, num_samples=S, decode=d, seed=tut.seed)
        for d in ("sample", "mean")}
 avert = {d: averted(p, dark["collided"]) for d, p in dec.items()}
 for d, p in dec.items():
@@ -116,19 +116,21 @@ tut.claim("mean decoding leaves a spread (from z alone) on the dark-ceiling moti
 #    than the prior) give a larger or a smaller TTC spread?
 
 # %%
-cfg = TrainConfig(epochs=tut.pick(3, 1), batch_size=64, seed=0, progress=False)
+cfg = TrainConfig(epochs=tut.pick(3, 1), batch_size=64, seed=tut.seed, progress=False)
 VARIANTS = {"init 1e-3, kl 1": (1e-3, 1.0), "init 0.05, kl 1": (0.05, 1.0),
             "init 0.05, kl 0.1": (0.05, 0.1)}
 variants = {}
 for name, (init, kl) in VARIANTS.items():
-    variants[name] = build_model("bbb", seed=0, options={"init_scale": init, "kl_weight": kl})
-    train_from_files(variants[name], run.train_files(), tut.root / f"bbb_init{init:g}_kl{kl:g}",
-                     cfg, val_fraction=run.cfg.val_fraction, restart_on_mismatch=True)
-files, idx = run.eval_indices(TRAIN_SET, 0)
+    variants[name] = build_model("bbb", seed=tut.seed,
+                                 options={"init_scale": init, "kl_weight": kl})
+    train_from_files(variants[name], run.train_files(),
+                     tut.work_dir / f"bbb_init{init:g}_kl{kl:g}", cfg,
+                     val_fraction=run.cfg.val_fraction, restart_on_mismatch=True)
+files, idx = tut.eval_indices(TRAIN_SET)
 held = read_rows(files, idx[: tut.pick(150, 12)])
 x_held, a_held = images_from_uint8(held["images"]), torch.as_tensor(held["actions"])
 med = {name: float(np.median(predict_motions(None, f, x_held, a_held, encoder="none",
-                                             num_samples=S, seed=0).ttc_std))
+                                             num_samples=S, seed=tut.seed).ttc_std))
        for name, f in variants.items()}
 q_scale = {name: float(f.scale().median()) for name, f in variants.items()}
 for name in variants:
@@ -232,7 +234,7 @@ rule = get_rule("uncertainty")
 asks = {}
 for enc in ("none", "amortized"):
     p = predict_motions(vae if enc == "amortized" else None, boot, x_c, a_c, encoder=enc,
-                        num_samples=S, seed=0)
+                        num_samples=S, seed=tut.seed)
     inputs = {"ttc_mean": p.ttc_mean, "ttc_std": p.ttc_std}
     # The same autonomy for both rows: the beta that reaches 70 % on these motions.
     beta = float(sweep(rule, m.collided, **inputs).thresholds_at(0.7)[0, 0])
