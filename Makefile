@@ -2,7 +2,8 @@
 #   make run    the main job: `ppl-ood reproduce textures --preset quick` (<= 15 min), prints the table
 #   make test   install what the tests need, lint, and run the test suite (what CI runs)
 #   make tutorial   every chapter of tutorials/ at the tutorial's scale, claims checked (<= 10 min)
-#   make notebooks  the chapters as executed notebooks in runs/tutorial/notebooks ([tutorial] extra)
+#   make notebooks  the chapters as executed notebooks in runs/tutorial/notebooks, published as
+#                   HTML (and the exercises' student version) in docs/tutorial/pages ([tutorial] extra)
 #
 # torch is installed first and pinned: on this project's machines `torch==2.13.0` is a CPU
 # build that pip takes from local disk; any other spec downloads a multi-GB CUDA build.
@@ -42,7 +43,7 @@ tutorial: install
 
 notebooks: install
 	$(BIN)/python -m pip install --quiet -e ".[tutorial]"
-	$(BIN)/python -m ppl_ood.tutorial --notebooks runs/tutorial/notebooks
+	$(BIN)/python -m ppl_ood.tutorial --notebooks runs/tutorial/notebooks --publish docs/tutorial/pages
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

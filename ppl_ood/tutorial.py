@@ -45,6 +45,8 @@ from typing import Any
 __all__ = [
     "CHAPTERS",
     "SCALES",
+    "SOLUTION_TAG",
+    "STUDENT_STUB",
     "TINY",
     "ClaimFailed",
     "band",
@@ -59,6 +61,7 @@ __all__ = [
     "seeds_markdown",
     "seeds_record",
     "source_of",
+    "student_version",
     "summary_markdown",
 ]
 
@@ -639,11 +642,43 @@ def run_chapters(
     return record
 
 
+#: The tag of a cell that holds an exercise's solution (``# %% tags=["solution"]``).
+SOLUTION_TAG = "solution"
+#: What a student version puts where solution cells were.
+STUDENT_STUB = "# Your solution here. (The chapter's published page has one that runs.)"
+
+
+def student_version(nb):
+    """A copy of notebook ``nb`` without its solutions, for students.
+
+    Every run of consecutive cells tagged :data:`SOLUTION_TAG` becomes one empty code cell
+    (:data:`STUDENT_STUB`); outputs are cleared, so nothing of the answer shows.
+    """
+    import copy
+
+    out = copy.deepcopy(nb)
+    stub = {"cell_type": "code", "execution_count": None, "metadata": {}, "outputs": [],
+            "source": STUDENT_STUB}  # fmt: skip
+    cells, prev_solution = [], False
+    for cell in out["cells"]:
+        solution = SOLUTION_TAG in cell.get("metadata", {}).get("tags", [])
+        if solution and not prev_solution:
+            cells.append(type(cell)(copy.deepcopy(stub)))  # a NotebookNode stays one
+        elif not solution:
+            if cell["cell_type"] == "code":
+                cell["outputs"], cell["execution_count"] = [], None
+            cells.append(cell)
+        prev_solution = solution
+    out["cells"] = cells
+    return out
+
+
 def notebooks(
     out: str | Path | None = None,
     folder: str | Path | None = None,
     execute: bool = True,
     timeout: int = 900,
+    publish: str | Path | None = None,
 ) -> list[Path]:
     """Render every chapter to a notebook (jupytext) and run it (nbclient), at the full scale.
 
@@ -656,9 +691,12 @@ def notebooks(
         folder: The chapters' folder (default the checkout's ``tutorials/``).
         execute: Run each notebook (else only convert).
         timeout: Seconds a cell may take.
+        publish: A folder for the pages to read without running anything: each executed
+            chapter as HTML with its figures inline (nbconvert), and a student version
+            (:func:`student_version`) of every chapter with solution cells.
 
     Returns:
-        The notebooks written.
+        The files written.
     """
     try:
         import jupytext
@@ -670,6 +708,15 @@ def notebooks(
         ) from None
     from ppl_ood.atomic import write_text_atomic
 
+    if publish is not None:
+        try:
+            from nbconvert import HTMLExporter
+        except ImportError:
+            raise RuntimeError(
+                'publishing needs nbconvert (the tutorial extra): pip install -e ".[tutorial]"'
+            ) from None
+        publish = Path(publish)
+        publish.mkdir(parents=True, exist_ok=True)
     out = Path(out) if out is not None else _anchored("runs/tutorial/notebooks")
     out.mkdir(parents=True, exist_ok=True)
     cwd = repository_root() or Path.cwd()
@@ -684,6 +731,16 @@ def notebooks(
             target = out / f"{path.stem}.ipynb"
             write_text_atomic(target, jupytext.writes(nb, fmt="ipynb"))
             written.append(target)
+            if publish is None:
+                continue
+            if execute:
+                html, _ = HTMLExporter().from_notebook_node(nb)
+                write_text_atomic(publish / f"{path.stem}.html", html)
+                written.append(publish / f"{path.stem}.html")
+            if any(SOLUTION_TAG in c.get("metadata", {}).get("tags", []) for c in nb.cells):
+                student = publish / f"{path.stem}_student.ipynb"
+                write_text_atomic(student, jupytext.writes(student_version(nb), fmt="ipynb"))
+                written.append(student)
     return written
 
 
@@ -784,6 +841,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="print the table of a tutorial.json record instead")
     ap.add_argument("--notebooks", default=None, metavar="OUT",
                     help="render and run every chapter as a notebook into OUT instead")
+    ap.add_argument("--publish", default=None, metavar="DIR",
+                    help="with --notebooks: also write each executed chapter as HTML and the "
+                         "student versions of the exercises into DIR (docs/tutorial/pages)")
     a = ap.parse_args(argv)
     if a.summary:
         print(summary_markdown(json.loads(Path(a.summary).read_text())))
@@ -804,7 +864,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if combined["all_held"] else 1
     if a.notebooks:
         try:
-            for path in notebooks(a.notebooks, a.chapters):
+            for path in notebooks(a.notebooks, a.chapters, publish=a.publish):
                 print(f"notebook: {path}")
         except (RuntimeError, ValueError) as e:
             print(f"tutorial: {e}", file=sys.stderr)

@@ -18,6 +18,7 @@ import pytest
 
 from ppl_ood.tutorial import (
     CHAPTERS,
+    STUDENT_STUB,
     ClaimFailed,
     Tutorial,
     band_gain_intervals,
@@ -26,6 +27,7 @@ from ppl_ood.tutorial import (
     default_root,
     seeds_markdown,
     seeds_record,
+    student_version,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -150,6 +152,25 @@ def test_the_claim_record_over_seeds_runs_each_seed_and_combines_them(tmp_path):
     assert sorted(seeds) == [0, 1]
     assert (root / "seed_1" / "tutorial.json").is_file()
     assert (root / "seed_1" / "figures" / "05_joint_model").is_dir()
+
+
+def test_the_student_version_drops_every_solution_and_every_output():
+    def cell(kind, src, tags=(), outputs=()):
+        c = {"cell_type": kind, "metadata": {"tags": list(tags)} if tags else {}, "source": src}
+        return c | ({"outputs": list(outputs), "execution_count": 1} if kind == "code" else {})
+
+    nb = {"cells": [cell("markdown", "## Exercise 1"), cell("code", "setup = 1", outputs=["x"]),
+                    cell("code", "answer = 42", ["solution"], ["42"]),
+                    cell("markdown", "the answer is 42", ["solution"]),
+                    cell("markdown", "## Exercise 2"),
+                    cell("code", "answer = 7", ["solution"], ["7"])]}
+    out = student_version(nb)
+    sources = [c["source"] for c in out["cells"]]
+    assert sources == ["## Exercise 1", "setup = 1", STUDENT_STUB, "## Exercise 2", STUDENT_STUB]
+    assert all(not c.get("outputs") for c in out["cells"])
+    assert nb["cells"][2]["source"] == "answer = 42"  # the published notebook is untouched
+    chapter10 = (FOLDER / "10_exercises.py").read_text()
+    assert chapter10.count('tags=["solution"]') >= 4  # its solutions are tagged
 
 
 def _rows(n=200, seed=0):

@@ -92,7 +92,11 @@ tut.show(fig, "one_motion")
 # ## How often the car crashes, and into what
 #
 # Same geometry means about the same crash rate in every environment: the controller that
-# drove the motions does not see the textures.
+# drove the motions does not see the textures. The hall is drawn large enough that 10-20 % of
+# the random controller's motions crash within 2 s, the rate the paper's tables imply (a rule
+# that averts 92.5 % of crashes at 90 % autonomy needs a crash rate of at most about 11 %;
+# docs/data.md). The denser halls of the project's earlier runs are the `textures_dense`
+# experiment.
 
 # %%
 rates = {env: float(data[env].collided[:, CRASH_STEP_2S].mean()) for env in envs}
@@ -107,9 +111,10 @@ train_rate = float(np.mean([rates[e] for e in cfg.train_envs]))
 monotone = all(bool((np.diff(d.collided.astype(int), axis=1) >= 0).all()) for d in data.values())
 tut.claim("every label is cumulative (never goes from collided back to free)", monotone)
 tut.claim(
-    "in the training environments between 20 % and 70 % of motions crash within 2 s",
-    all(0.2 <= rates[e] <= 0.7 for e in cfg.train_envs),
-    rates={e: rates[e] for e in cfg.train_envs},
+    "in every environment, training and test, between 10 % and 20 % of motions crash within 2 s "
+    "(the paper's regime)",
+    all(0.10 <= rates[e] <= 0.20 for e in envs),
+    rates=rates,
 )
 tut.claim(
     "each test environment's 2-s crash rate is within 10 points of the training mean "

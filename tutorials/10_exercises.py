@@ -65,7 +65,7 @@ tut.say(f"the random rule averts {RANDOM:.1f} % of the crashes on the mean over 
 # one spreads the TTC samples most, and why? (Hint: docs of
 # `ppl_ood.evaluation.ttc.TTCMethod`.)
 
-# %%
+# %% tags=["solution"]
 boot = load_family(tut.checkpoint("bootstrap"))
 ttc = {m: predict_motions(vae, boot, x_dark, a_dark, num_samples=S, ttc=m, seed=tut.seed)
        for m in ("expected", "sampled", "threshold")}
@@ -85,7 +85,7 @@ tut.claim("the sampled TTC spreads most (it adds the coin flip of each curve to 
 # How much of the deterministic + VAE spread goes, and does the car then avert more or fewer
 # crashes under the dark ceiling? (Chapter 4 measures the first on its own motions.)
 
-# %%
+# %% tags=["solution"]
 det = load_family(tut.checkpoint("deterministic"))
 dec = {d: predict_motions(vae, det, x_dark, a_dark, num_samples=S, decode=d, seed=tut.seed)
        for d in ("sample", "mean")}
@@ -115,7 +115,7 @@ tut.claim("mean decoding leaves a spread (from z alone) on the dark-ceiling moti
 # 2. At that wider start, does tempering the KL term (`kl_weight` 0.1: the data count more
 #    than the prior) give a larger or a smaller TTC spread?
 
-# %%
+# %% tags=["solution"]
 cfg = TrainConfig(epochs=tut.pick(3, 1), batch_size=64, seed=tut.seed, progress=False)
 VARIANTS = {"init 1e-3, kl 1": (1e-3, 1.0), "init 0.05, kl 1": (0.05, 1.0),
             "init 0.05, kl 0.1": (0.05, 0.1)}
@@ -148,7 +148,7 @@ tut.claim("1. at the same epochs and KL weight, starting the scales at 0.05 give
 tut.claim("2. at the same start and epochs, tempering the KL (kl_weight 0.1) gives a larger "
           "median TTC std than kl_weight 1", tempered, medians=med, scales=q_scale)
 
-# %% [markdown]
+# %% [markdown] tags=["solution"]
 # Why tempering can *widen* the predictions while it narrows q: the KL term pulls every
 # weight's posterior scale toward the prior's (printed above, far wider than 0.05), so a
 # smaller `kl_weight` lets the data shrink the scales more, and the median scales printed
@@ -158,7 +158,7 @@ tut.claim("2. at the same start and epochs, tempering the KL (kl_weight 0.1) giv
 # little from where they started (the second claim below), so the start decides most of the
 # spread.
 
-# %%
+# %% tags=["solution"]
 tut.claim("tempering (kl_weight 0.1) gives smaller median posterior scales than kl_weight 1 at "
           "the same start and epochs", q_scale["init 0.05, kl 0.1"] < q_scale["init 0.05, kl 1"],
           scales=q_scale)
@@ -174,7 +174,7 @@ tut.claim("after these epochs every variant's median posterior scale is within a
 # which no training environment has, generate motions, and ask: what share of the crashes do
 # the cones cause, and does the predictor see them?
 
-# %%
+# %% tags=["solution"]
 scenario = """
 [scenario]
 name = "my_cones"
@@ -249,7 +249,7 @@ for enc in ("none", "amortized"):
             f"of the {int(other.sum())} other crashes; stopping at random would stop on "
             f"{100 * (1 - a['autonomy']):.0f} % of each")
 
-# %% [markdown]
+# %% [markdown] tags=["solution"]
 # The answer on this run, at the same autonomy (70 %) for both rows: the predictor hardly sees
 # the cones. With or without the VAE the car stops on a smaller share of the cone crashes than
 # of the crashes into walls and boxes, and on fewer of them than a random rule would: an
@@ -257,7 +257,7 @@ for enc in ("none", "amortized"):
 # (chapter 8). The cone crashes are few (their number is printed above), so read the shares as
 # coarse.
 
-# %%
+# %% tags=["solution"]
 tut.claim("at 70 % autonomy, with and without the VAE, the car stops on a smaller share of the "
           "cone crashes than of the other crashes",
           all(v["cone crashes"] < v["other crashes"] for v in asks.values()), asks=asks)
