@@ -341,17 +341,41 @@ def lead_table(named: list[tuple[str, dict]]) -> list[str]:
     return lines if len(lines) > 2 else []
 
 
-def compact_table(named: list[tuple[str, dict]]) -> list[str]:
+#: The claims record a page writes per run (beside its figures): what the README's table reads.
+CLAIMS_FILE = "claims.json"
+
+
+def claims_file(metrics: dict, run: Path) -> dict:
+    """The claims record of a run: its claim records, experiment, seeds and machine.
+
+    Small (a few kB, unlike the run's ``metrics.json``), so that it is committed beside the
+    page's figures and the README's table can be rebuilt from the repository alone.
+    """
+    conf_path = run / "config.json"
+    conf = json.loads(conf_path.read_text()) if conf_path.is_file() else {}
+    exp = metrics["experiment"]
+    return {
+        "run": run.name,
+        "experiment": exp["name"],
+        "preset": exp["preset"],
+        "seeds": metrics["seeds"],
+        "machine": conf.get("machine"),
+        "claims": claim_records(metrics),
+    }
+
+
+def compact_table(named: list[tuple[str, list[dict]]]) -> list[str]:
     """The README's table: a row per claim and set, a column per run.
 
-    Each cell holds the verdict where beta >= 0 (with its levels), then on the whole curve;
-    "–" where the run has no such set
-    (``python scripts/results_page.py RUNS --out PAGE --readme-table`` prints it).
+    ``named``: (column label, the run's claim records) pairs (:func:`claim_records`, or the
+    ``claims`` of a stored :data:`CLAIMS_FILE`). Each cell holds the verdict where beta >= 0
+    (with its levels), then on the whole curve; "–" where the run has no such set
+    (``python scripts/results_page.py --readme-table CLAIMS.json ...`` prints it).
     """
     labels = [label for label, _ in named]
     cells: dict[tuple[str, str], dict[str, str]] = {}  # (claim, set) -> run -> verdicts
-    for label, m in named:
-        for r in claim_records(m):
+    for label, records in named:
+        for r in records:
             if r["crashes"] != "all crashes":  # the front page: all crashes; the rest on the page
                 continue
             averse = _verdict(r["averse"])
@@ -414,6 +438,7 @@ def build_page(runs: list[Path], out: Path, notes: Path | None = None) -> str:
         wall = metrics["wall_seconds"]
         dest = fig_root / run.name
         dest.mkdir(parents=True, exist_ok=True)
+        (dest / CLAIMS_FILE).write_text(json.dumps(claims_file(metrics, run), indent=1) + "\n")
         parts.append(f"## {exp['name']}, preset `{exp['preset']}` (`{run.name}`)\n")
         conf_path = run / "config.json"
         machine = json.loads(conf_path.read_text()).get("machine") if conf_path.is_file() else None
@@ -487,17 +512,30 @@ def main(argv: list[str] | None = None) -> int:
     """Parse the arguments and write the page."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="*", type=Path, help="finished run folders")
-    parser.add_argument("--out", type=Path, required=True, help="the page (e.g. docs/results.md)")
+    parser.add_argument("--out", type=Path, default=None, help="the page (e.g. docs/results.md)")
     parser.add_argument("--notes", type=Path, default=None, help="Markdown to include (optional)")
     parser.add_argument("--tiny", action="store_true", help="make a tiny run first (smoke test)")
     parser.add_argument(
         "--readme-table",
-        action="store_true",
-        help="also print the README's table of claims (where beta >= 0, and on the whole curve)",
+        nargs="*",
+        type=Path,
+        default=None,
+        metavar="CLAIMS",
+        help="print the README's table of claims (where beta >= 0, and on the whole curve) "
+        f"from stored {CLAIMS_FILE} files (columns in their order, labelled by experiment), "
+        "or, with none named, from the runs given",
     )
     ns = parser.parse_args(argv)
+    if ns.readme_table and not ns.runs:  # the table alone, from committed claims records
+        stored = [json.loads(p.read_text()) for p in ns.readme_table]
+        named = [(f"`{c['experiment']}`, {len(c['seeds'])} {c['preset']} seed"
+                  + ("s" if len(c["seeds"]) != 1 else ""), c["claims"]) for c in stored]
+        print("\n".join(compact_table(named)))
+        return 0
     runs = list(ns.runs)
     out = ns.out
+    if out is None:
+        parser.error("--out is required (the page to write), except for --readme-table CLAIMS")
     if ns.tiny:
         runs.append(_tiny(ns.out.parent / "results_tiny"))
         out = ns.out.with_suffix(".md") if ns.out.suffix != ".md" else ns.out
@@ -505,8 +543,9 @@ def main(argv: list[str] | None = None) -> int:
     if not runs or missing:
         parser.error(f"pass finished run folders (with metrics.json); missing: {missing}")
     build_page(runs, out, ns.notes)
-    if ns.readme_table:
-        named = [(r.name, json.loads((r / "metrics.json").read_text())) for r in runs]
+    if ns.readme_table is not None:
+        named = [(r.name, claim_records(json.loads((r / "metrics.json").read_text())))
+                 for r in runs]  # fmt: skip
         print("\n".join(compact_table(named)))
     if ns.out != out:  # --tiny with a non-.md --out (the test harness): also leave that file
         ns.out.write_text(json.dumps({"page": str(out)}))
