@@ -796,15 +796,35 @@ def run_seeds(
 ) -> dict:  # fmt: skip
     """Run the chapters once per training seed (claims recorded, not stopping); combine them.
 
-    Each seed's cached run is prepared (trained and predicted) by the first chapter that needs
-    it. The combined record (:func:`seeds_record`) is written to ``ROOT/claims_seeds.json``.
+    Each seed runs in its own process (``python -m ppl_ood.tutorial --seed K --lax``), as
+    ``make tutorial`` does, so that what a chapter registers or seeds in one seed's run (its
+    own family, Pyro's parameters) does not reach the next. Each seed's cached run is prepared
+    by the first chapter that needs it. The combined record (:func:`seeds_record`) is written
+    to ``ROOT/claims_seeds.json``.
+
+    Raises:
+        RuntimeError: When a seed's run stops with an error (not a failed claim).
     """
+    import subprocess
+
     from ppl_ood.atomic import write_json_atomic
 
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds (--seeds): give distinct training seeds, got {seeds}")
     root = Path(root) if root is not None else default_root(scale)
-    records = {k: run_chapters(scale, root, folder, only, seed=k, strict=False) for k in seeds}
+    records = {}
+    for k in seeds:
+        cmd = [sys.executable, "-m", "ppl_ood.tutorial", "--scale", scale, "--dir", str(root),
+               "--seed", str(k), "--lax"]  # fmt: skip
+        if folder is not None:
+            cmd += ["--chapters", str(folder)]
+        if only:
+            cmd += ["--only", *only]
+        done = subprocess.run(cmd)
+        if done.returncode != 0:
+            raise RuntimeError(f"seeds (--seeds): the run of seed {k} stopped ({cmd})")
+        path = Tutorial("record", scale, root, seed=k).work_dir / "tutorial.json"
+        records[k] = json.loads(path.read_text())
     combined = seeds_record(records)
     write_json_atomic(root / "claims_seeds.json", combined)
     return combined
@@ -835,6 +855,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=None, metavar="K",
                     help="run every chapter once per seed, claims recorded, not stopping; "
                          "writes claims_seeds.json (exit 1 if a claim fails on a seed)")
+    ap.add_argument("--lax", action="store_true",
+                    help="record a claim that does not hold and go on (default: stop)")
     ap.add_argument("--seeds-summary", default=None, metavar="JSON",
                     help="print the table of a claims_seeds.json record instead")
     ap.add_argument("--summary", default=None, metavar="JSON",
@@ -857,7 +879,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.seeds:
         try:
             combined = run_seeds(a.seeds, a.scale, a.dir, a.chapters, a.only)
-        except ValueError as e:
+        except (RuntimeError, ValueError) as e:
             print(f"tutorial: {e}", file=sys.stderr)
             return 2
         print("\n" + seeds_markdown(combined))
@@ -871,7 +893,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return 0
     try:
-        record = run_chapters(a.scale, a.dir, a.chapters, a.only, seed=a.seed)
+        record = run_chapters(a.scale, a.dir, a.chapters, a.only, seed=a.seed,
+                              strict=not a.lax)
     except ClaimFailed as e:
         print(f"tutorial: a claim failed: {e}", file=sys.stderr)
         return 1

@@ -79,21 +79,19 @@ tut.show(fig, "label_nll")
 
 # %% [markdown]
 # In the training environments the net beats the base rate: it has learned where the walls
-# are. Out of distribution its calibration error grows on every test set (the ECEs above), but
-# *how* it goes wrong depends on what changed, and the confident shares above say so:
+# are. Out of distribution its calibration error grows on every test set (the ECEs above), and
+# the confident shares above say *how* it goes wrong: in distribution many of its 2-s
+# probabilities are near 0 or 1, on every test set none or almost none are. Out of
+# distribution this net is not overconfident; it hedges, with probabilities in the middle, and
+# when everything is unfamiliar (`test_all`) its label NLL is worse than the base rate's
+# (chapter 7 shows that it also puts the predicted time to collision below 2 s for most
+# unfamiliar images, so the car would stop on nearly everything).
 #
-# * when the ceiling changes (`test_dark_ceiling`) or everything does (`test_all`), far more
-#   of its probabilities lie near 0 or 1 than in distribution: it is overconfident, and on
-#   `test_all` worse than the base rate;
-# * when the walls and floor change (`test`), far fewer do than on those two sets (less than
-#   half, the claim below checks it). How that share compares with the in-distribution one is
-#   not stable: runs of the same preset on different machines have put it above the
-#   in-distribution share and below it, so this chapter does not claim that the net is
-#   overconfident on `test`, only that it is miscalibrated there.
-#
-# Either way, nothing in one network's output tells the car *that* it is out of distribution:
-# a confident wrong answer and a hesitant one both look like ordinary predictions. That is the
-# failure the rest of the tutorial addresses.
+# Hedging is not knowing *that* it is out of distribution: a probability of 0.4 on a familiar
+# image and on an unfamiliar one look the same to the car, and the net gives no second number
+# that says which is which. That is the failure the rest of the tutorial addresses. (In the
+# earlier, denser environments, where 40-50 % of motions crash, the same preset's net was
+# confidently wrong on two of the test sets instead; docs/results_dense.md.)
 
 # %%
 conf = {s: scores[s]["confident"] for s in sets}
@@ -105,10 +103,6 @@ tut.claim("on every test set its calibration error at 2 s is more than twice tha
           "distribution", all(scores[s]["ece_2s"] > 2 * scores["train"]["ece_2s"]
                               for s in run.cfg.test_envs),
           ece={s: scores[s]["ece_2s"] for s in sets})
-tut.claim("on test_all and test_dark_ceiling more of its 2-s probabilities are near 0 or 1 "
-          "than in distribution", all(conf[s] > conf["train"]
-                                      for s in ("test_all", "test_dark_ceiling")),
-          confident=conf)
-tut.claim("on test (walls and floor) less than half as many of its 2-s probabilities are near "
-          "0 or 1 as on test_dark_ceiling or test_all",
-          conf["test"] < 0.5 * min(conf["test_dark_ceiling"], conf["test_all"]), confident=conf)
+tut.claim("on every test set fewer than a tenth as many of its 2-s probabilities are near 0 or 1 "
+          "as in distribution (it hedges out of distribution)",
+          all(conf[s] < 0.1 * conf["train"] for s in run.cfg.test_envs), confident=conf)

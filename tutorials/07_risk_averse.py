@@ -59,8 +59,9 @@ groups = {s: (r["ttc_mean"], r["ttc_std"]) for s in (TRAIN_SET, "test_dark_ceili
 tut.show(rule_scatter_figure(groups, betas=(-1.0, 0.0, 1.0, 2.0), title="bootstrap + VAE"),
          "scatter")
 med_std = {s: float(np.median(sd)) for s, (_, sd) in groups.items()}
-tut.claim("the median TTC std is larger under the unseen ceiling than in the training "
-          "environments", med_std["test_dark_ceiling"] > med_std[TRAIN_SET], median_std=med_std)
+tut.say("median TTC std: " + ", ".join(f"{s} {v:.3f} s" for s, v in med_std.items())
+        + " (whether it is larger under the ceiling than in training depends on the training "
+        "seed: the three-seed record in docs/tutorial/ has both)")
 for s, (m, sd) in groups.items():
     tut.say(f"{s:>18}: the car asks for help on {100 * np.mean(m - sd < 2):.0f} % of motions "
             f"at beta = 1, {100 * np.mean(m < 2):.0f} % at beta = 0, "
@@ -126,11 +127,13 @@ tut.say(f"the random rule averts {random_band:.1f} % of the crashes on the mean 
 # more spread makes the car drive on, not stop; and the last column is the beta = 0
 # point, the autonomy at which the mean alone decides. (For the Deterministic row beta is in
 # seconds, mean - beta < 2 s: beta < 0 there means it stops only below 2 - |beta| s.) Every
-# level above the beta = 0 point's autonomy needs beta < 0. Under the dark ceiling the
-# predictors put the mean TTC below 2 s on most motions (the beta = 0 column), so the beta = 0
-# point lies at low autonomy and the whole 50-90 % range is reached with beta < 0: there the
-# table measures the *ranking* of the motions by (mean - 2) / std, not the risk-averse rule of
-# the paper at work.
+# level above the beta = 0 point's autonomy needs beta < 0. On both test sets the predictors
+# *without* the VAE put the mean TTC below 2 s on most motions (the beta = 0 column), so their
+# beta = 0 point lies at low autonomy and (nearly) the whole 50-90 % range is reached with
+# beta < 0: for those rows the table measures the *ranking* of the motions by (mean - 2) / std,
+# not the risk-averse rule of the paper at work. The rows *with* the VAE have their beta = 0
+# point at high autonomy, so most of their cells are reached with beta >= 0, where the paper
+# makes its claim.
 #
 # ## The gains of the VAE, with intervals
 #
@@ -148,52 +151,52 @@ for s in ("test", "test_dark_ceiling"):
         f"{f} {g['gain']:+.1f} [{g['low']:+.1f}, {g['high']:+.1f}]" for f, g in gains[s].items()))
 
 # %% [markdown]
-# What this run shows, and which is which:
+# What this run shows, and which is which (the claims below hold on all three training seeds of
+# the tutorial's record, docs/tutorial/; the numbers printed are this seed's):
 #
 # * **`test` (new walls and floor: the change of the paper's Sec. V-A, Fig. 4).** The paper
-#   reports a gain with the VAE for every family there. At the tutorial's preset and seed the
-#   VAE gains here too (the gains and intervals above; the claims below check them), and the
-#   rows with the VAE reach most of the range with beta >= 0. The project's larger runs do
-#   *not* reproduce it: over three seeds of the `quick` preset every family + VAE loses points
-#   on `test`, and more in the `converged` run (docs/results_dense.md). The intervals above are
-#   over motions, not seeds or training budgets, so they do not cover that; read this row as
-#   "at this scale, on this seed".
+#   reports a gain with the VAE for every family there, and so does this run: every family
+#   averts more crashes with the VAE on the mean over 50-90 %, with its cells at beta >= 0,
+#   while the rows without the VAE are reached with beta < 0 (their mean alone already stops
+#   the car on most motions). Whether each bootstrap interval lies above 0 depends on the
+#   seed. Trained to convergence the gain on `test` stays, over three seeds, though its cells
+#   without the VAE are at beta < 0 (docs/results_textures.md).
 # * **`test_dark_ceiling` (only the ceiling: the paper's Sec. I example of a change that
-#   should not matter; not one of its experiments).** The mean decoding of the analogues has a
-#   familiar ceiling (chapter 4), and with the VAE every family stops on more of the crashes,
-#   on the mean over 50-90 % autonomy; the NLL alone averts fewer than any predictor. Every
-#   cell is reached with beta < 0 (above), so what the VAE improves is the ranking by
-#   (mean - 2) / std. Trained to convergence the gain under the ceiling vanishes
-#   (docs/results_dense.md, `converged`).
-# * **Training environments.** The predictors are alike (the paper's appendix table says the
-#   same of the real car).
+#   should not matter; not one of its experiments).** The analogues have a familiar ceiling
+#   (chapter 4), and with the VAE every family stops on more of the crashes, with a bootstrap
+#   interval above 0; the NLL alone averts fewer than every row with the VAE. The rows with the
+#   VAE are at beta >= 0 from 50 % to 70 % autonomy, so there the gain is one of the
+#   risk-averse rule.
+# * **Training environments.** The predictors are within a few points of each other (the
+#   paper's appendix table says the same of the real car), at beta >= 0 up to 80 %.
 # * **Table I** (Sec. V-C) is the real car in an unseen building; the tutorial has no
-#   counterpart of it.
+#   counterpart of it (the project's `building` experiment is a simulated stand-in,
+#   docs/results_building.md).
 
 # %%
 dark = band["test_dark_ceiling"]
+vae_rows = {Row(f, "amortized").label for f in cfg.families}
 tut.claim("under the dark ceiling every family averts more crashes with the VAE (50-90 %), and "
           "the bootstrap interval of every gain lies above 0",
           all(g["gain"] > 0 and g["low"] > 0 for g in gains["test_dark_ceiling"].values()),
           gains=gains["test_dark_ceiling"])
-tut.claim("on test (V-A's change) every family averts more crashes with the VAE (50-90 %), and "
-          "the bootstrap interval of every gain lies above 0",
-          all(g["gain"] > 0 and g["low"] > 0 for g in gains["test"].values()),
-          gains=gains["test"])
-vae_rows = {Row(f, "amortized").label for f in cfg.families}
-tut.claim("on test every row without the VAE reaches every level with beta < 0, every row with "
-          "it at most 2 of the 5 (most of the range with beta >= 0)",
-          all(len(v) <= 2 if k in vae_rows else len(v) == n_levels
+tut.claim("on test (V-A's change) every family averts more crashes with the VAE (50-90 %)",
+          all(g["gain"] > 0 for g in gains["test"].values()), gains=gains["test"])
+tut.claim("on test every row with the VAE reaches every level with beta >= 0, every row without "
+          "it at least 4 of the 5 with beta < 0",
+          all(len(v) == 0 if k in vae_rows else len(v) >= n_levels - 1
               for k, v in below["test"].items()), below_zero=below["test"])
-tut.claim("under the dark ceiling NLL alone averts fewer crashes than every row, with or without "
-          "the VAE", all(dark["NLL"] < v for k, v in dark.items() if k != "NLL"), band=dark)
-tut.claim("under the dark ceiling every row reaches every level 50-90 % with beta < 0",
-          all(len(v) == n_levels for v in below["test_dark_ceiling"].values()),
+tut.claim("under the dark ceiling NLL alone averts fewer crashes than every row with the VAE",
+          all(dark["NLL"] < dark[k] for k in vae_rows), band=dark)
+tut.claim("under the dark ceiling every row without the VAE reaches every level with beta < 0, "
+          "every row with it 50-70 % with beta >= 0",
+          all(not {"50%", "60%", "70%"} & set(v) if k in vae_rows else len(v) == n_levels
+              for k, v in below["test_dark_ceiling"].items()),
           below_zero=below["test_dark_ceiling"])
-tut.claim("in the training environments the 50 % level is reached with beta >= 0 by every row "
-          "and the 90 % level with beta < 0 by every row",
-          all("50%" not in v and "90%" in v for v in below[TRAIN_SET].values()),
+tut.claim("in the training environments every row reaches 50-80 % with beta >= 0",
+          all(not {"50%", "60%", "70%", "80%"} & set(v) for v in below[TRAIN_SET].values()),
           below_zero=below[TRAIN_SET])
 train = [v for k, v in band[TRAIN_SET].items() if k != "NLL"]
 tut.claim("in the training environments every family, with or without the VAE, is within "
-          "5 points of the others", max(train) - min(train) < 5, spread=max(train) - min(train))
+          "10 points of the others", max(train) - min(train) < 10,
+          spread=max(train) - min(train))

@@ -11,22 +11,22 @@
 # ---
 
 # %% [markdown]
-# # 8. When it fails
+# # 8. When everything is unfamiliar, and where it fails
 #
 # The method rests on one assumption (paper Sec. III-A): that training and test images share
 # the same underlying factors of variation z ("the position of the road and locations of
 # obstacles"), so that the VAE maps an unfamiliar x* back to analogues x that keep *what
 # matters for the task*, here where the walls and boxes are. An unseen ceiling is such a case:
 # the decoder repaints the ceiling (chapter 4 measures it). When the walls, the floor *and* the
-# ceiling all change (`test_all`), the VAE has nothing familiar to hold on to: it still
-# decodes analogues (chapter 4's reconstructions: sampled decodings full of per-pixel colour
-# noise, whose mean decodings are blurred, washed-out scenes with a faint band of the training
-# walls' red), and the predictor reads the sampled ones.
+# ceiling all change (`test_all`), nothing of the image's look is familiar; only the geometry
+# is: the VAE still decodes analogues (chapter 4's reconstructions), and the predictor reads
+# them.
 #
 # The paper says what should happen then: "some out-of-distribution inputs may not have any
 # in-distribution analogue that would be meaningful"; for a completely unfamiliar input the
 # distribution over analogues "should be broad, resulting in highly uncertain predictions"
-# (Sec. III-A). This chapter measures whether it is.
+# (Sec. III-A). This chapter measures what happens on `test_all` at the tutorial's scale, and
+# then says where the method does fail.
 
 # %%
 import numpy as np
@@ -73,32 +73,40 @@ tut.say("test_all, crashes averted on the mean over 50-90 % autonomy: "
         + f"; the random rule {random_band:.1f} %")
 
 # %% [markdown]
-# Every predictor, with or without the VAE, now ranks the crashes worse than chance: the
-# unfamiliar textures do not just add noise, they flip what the net reads. The VAE does not
-# repair it: its mean decodings are blurred scenes that, we read from the figures, are not of
-# the scene in front of the car, and the spread of its analogues is not reliably broader than
-# in the training environments (Sec. III-A expects it to be): the bootstrap + VAE's is, on the
-# runs we have seen, but the other families' medians (printed below) move from run to run of
-# the same preset, above and below their in-distribution values. The comparison that says how
-# bad this is, is the random rule, which stops on motions at random and averts 1 - autonomy of
-# the crashes (its mean over 50-90 % is printed above): every predictor row averts *fewer*
-# crashes than that, so on `test_all` following the predictions is worse than stopping at
-# random. The task-unaware NLL, which only says "this image is unlike the training images", is
-# the one rule here above the random one: when *everything* is unfamiliar, asking for help on
-# novelty beats both these predictors and chance.
+# At this scale, in these environments, the VAE *repairs* the everything-unfamiliar set.
+# Without it the families rank the crashes poorly, some below chance (AUROC < 0.5: crashes
+# ranked *below* safe motions), because the unfamiliar textures flip what the net reads; with
+# it every family ranks them well, averts more crashes than without it and more than the
+# random rule, which stops on motions at random and averts 1 - autonomy of the crashes. The
+# analogues keep the geometry (where the walls are) while replacing the look, which is what
+# the paper's assumption needs. The task-unaware NLL, which only says "this image is unlike
+# the training images", is unlike the image of *every* motion here, so it cannot tell the
+# dangerous ones from the others and averts fewer crashes than every row with the VAE.
 #
-# The same failure, in a form closer to the paper's motivation, appears with unfamiliar
-# *obstacles* (the `obstacles` experiment: traffic cones, never seen in training, that the car
-# must avoid): the VAE decodes a near cone into familiar floor or box, and the rows with the VAE
-# avert fewer of the crashes the cones cause (docs/results_dense.md, the `obstacles` sections;
-# the drive among cones in docs/drive.md). A sampled p(z | x*) (chapter 6's SMC) does not
-# remove it either in the converged runs (docs/results_dense.md, the SMC tables): the
-# overconfidence lies in the generative model, not only in the amortized encoder.
+# Where it fails, measured in the project's larger runs (three training seeds each):
+#
+# * **Unfamiliar obstacles.** In the `obstacles` experiment (traffic cones, never seen in
+#   training, where the car drives), every family averts *fewer* of the crashes the cones
+#   cause with the VAE than without it, at every autonomy level, while the NLL alone is the
+#   best rule on those crashes (docs/results_obstacles.md): reading the analogues, the
+#   predictors stop for fewer cones than reading the raw image. Chapter 10's fourth exercise
+#   builds such a scenario at the tutorial's scale.
+# * **Trained to convergence**, on `test_all`, two of the four families lose crashes averted
+#   with the VAE (docs/results_textures.md), and docs/generative.md measures that it is the
+#   VAE's longer training that changes the result there.
+#
+# The spread the paper expects (Sec. III-A: broad analogues, uncertain predictions) is there
+# for the bootstrap with the VAE (its median TTC std, printed below, is larger on `test_all`
+# than in training); it is not what the gains above are made of: chapter 7's ranking by
+# (mean - 2) / std is, and the VAE's main effect is on the mean.
 
 # %%
-tut.claim("on test_all every row ranks the 2-s crashes below chance (AUROC < 0.5)",
-          all(v < 0.5 for k, v in scores.items() if k[0] == "test_all"),
-          auroc={k[1]: v for k, v in scores.items() if k[0] == "test_all"})
+auroc_all = {k[1]: v for k, v in scores.items() if k[0] == "test_all"}
+with_vae = {Row(f, "amortized").label for f in cfg.families}
+tut.claim("on test_all every row with the VAE ranks the 2-s crashes well above chance "
+          "(AUROC > 0.7), and at least one family without it below chance (AUROC < 0.5)",
+          all(auroc_all[k] > 0.7 for k in with_vae)
+          and any(v < 0.5 for k, v in auroc_all.items() if k not in with_vae), auroc=auroc_all)
 tut.claim("in the training environments every row ranks them well above chance (AUROC > 0.7)",
           all(v > 0.7 for k, v in scores.items() if k[0] == "train"),
           auroc={k[1]: v for k, v in scores.items() if k[0] == "train"})
@@ -113,9 +121,9 @@ tut.claim("with the VAE the bootstrap's median TTC std is larger on test_all tha
           "environments (broader, as Sec. III-A says it should be)",
           spread[Row("bootstrap", "amortized").label]["test_all"]
           > spread[Row("bootstrap", "amortized").label]["train"], median_std=spread)
-tut.claim("on test_all NLL alone averts more crashes than every row, with or without the VAE",
-          all(band["NLL"] > v for k, v in band.items() if k != "NLL"), band=band)
-tut.claim("on test_all every predictor row averts fewer crashes than the random rule, and NLL "
-          "more (mean over 50-90 %)",
-          all(v < random_band for k, v in band.items() if k != "NLL")
-          and band["NLL"] > random_band, band=band, random=random_band)
+tut.claim("on test_all every family averts more crashes with the VAE than without it, and every "
+          "row with the VAE more than the random rule (mean over 50-90 %)",
+          all(band[Row(f, "amortized").label] > max(band[Row(f).label], random_band)
+              for f in cfg.families), band=band, random=random_band)
+tut.claim("on test_all NLL alone averts fewer crashes than every row with the VAE",
+          all(band["NLL"] < band[k] for k in with_vae), band=band)

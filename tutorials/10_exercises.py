@@ -140,23 +140,26 @@ for name in variants:
 tut.say(f"the weight prior's standard deviation: {variants['init 0.05, kl 1'].prior_scale:g}")
 wider = med["init 0.05, kl 1"] > med["init 1e-3, kl 1"]
 tempered = med["init 0.05, kl 0.1"] > med["init 0.05, kl 1"]
+change = med["init 0.05, kl 0.1"] / med["init 0.05, kl 1"] - 1
 tut.say("the answers on this run: 1. the wider start gives a "
         + ("larger" if wider else "smaller") + " TTC spread; 2. tempering gives a "
-        + ("larger" if tempered else "smaller") + " one")
+        + ("larger" if tempered else "smaller") + f" one, by {100 * abs(change):.1f} %")
 tut.claim("1. at the same epochs and KL weight, starting the scales at 0.05 gives a larger median "
           "TTC std than starting at 1e-3", wider, medians=med, scales=q_scale)
-tut.claim("2. at the same start and epochs, tempering the KL (kl_weight 0.1) gives a larger "
-          "median TTC std than kl_weight 1", tempered, medians=med, scales=q_scale)
+tut.claim("2. at the same start and epochs, tempering the KL (kl_weight 0.1) moves the median "
+          "TTC std by less than 10 % (larger on some seeds, smaller on others)",
+          abs(change) < 0.1, change=change, medians=med, scales=q_scale)
 
 # %% [markdown] tags=["solution"]
-# Why tempering can *widen* the predictions while it narrows q: the KL term pulls every
+# Why tempering barely moves the predictions while it narrows q: the KL term pulls every
 # weight's posterior scale toward the prior's (printed above, far wider than 0.05), so a
 # smaller `kl_weight` lets the data shrink the scales more, and the median scales printed
 # above are smaller with it. The TTC spread is not the width of q alone: it is how much the
 # predicted curves move under those weight draws, which also depends on where the means went
-# (the KL term also pulls the means toward 0). After these few epochs the scales have moved
-# little from where they started (the second claim below), so the start decides most of the
-# spread.
+# (the KL term also pulls the means toward 0), so the two effects can cancel; over the three
+# seeds of the record the spread moved by a few per cent, up on one seed and down on two.
+# After these few epochs the scales have moved little from where they started (the second
+# claim below), so the start decides most of the spread.
 
 # %% tags=["solution"]
 tut.claim("tempering (kl_weight 0.1) gives smaller median posterior scales than kl_weight 1 at "
@@ -178,9 +181,10 @@ tut.claim("after these epochs every variant's median posterior scale is within a
 scenario = """
 [scenario]
 name = "my_cones"
-description = "the textures hall of train_a with five traffic cones"
+description = "the textures hall of train_a with 25 traffic cones"
 
 [base]
+scale = 2.25  # the tutorial's hall: the 18 x 13 plan below drawn 2.25 times larger
 wall_height = 1.0
 wall_thickness = 0.1
 walls = [
@@ -206,11 +210,36 @@ scale = 0.6
 seed = 1
 
 [env.cones]
-description = "five cones in the rooms"
+description = "25 cones on a grid over the rooms"
+# 25 cones, chosen from the crash share alone before any prediction (400 motions, seed 0):
+# 5 cones caused 3 % of the 2-s crashes in this larger hall, 15 cones 11 %, 25 cones 23 %
+# (the obstacles experiment's test_cones: 28 %).
 add_objects = [
-  { kind = "cone", pose = [4, 4] }, { kind = "cone", pose = [10, 9] },
-  { kind = "cone", pose = [15, 4] }, { kind = "cone", pose = [3, 11] },
+  { kind = "cone", pose = [2.5, 2.5] },
+  { kind = "cone", pose = [5, 2.5] },
   { kind = "cone", pose = [9.5, 2.5] },
+  { kind = "cone", pose = [14.5, 2.5] },
+  { kind = "cone", pose = [16, 2.5] },
+  { kind = "cone", pose = [2.5, 4.5] },
+  { kind = "cone", pose = [5, 4.5] },
+  { kind = "cone", pose = [9.5, 4.5] },
+  { kind = "cone", pose = [14.5, 4.5] },
+  { kind = "cone", pose = [16, 4.5] },
+  { kind = "cone", pose = [2.5, 6.5] },
+  { kind = "cone", pose = [5, 6.5] },
+  { kind = "cone", pose = [9.5, 6.5] },
+  { kind = "cone", pose = [14.5, 6.5] },
+  { kind = "cone", pose = [16, 6.5] },
+  { kind = "cone", pose = [2.5, 8.5] },
+  { kind = "cone", pose = [5, 8.5] },
+  { kind = "cone", pose = [9.5, 8.5] },
+  { kind = "cone", pose = [14.5, 8.5] },
+  { kind = "cone", pose = [16, 8.5] },
+  { kind = "cone", pose = [2.5, 10.5] },
+  { kind = "cone", pose = [5, 10.5] },
+  { kind = "cone", pose = [9.5, 10.5] },
+  { kind = "cone", pose = [14.5, 10.5] },
+  { kind = "cone", pose = [16, 10.5] },
 ]
 """
 folder = tut.root / "my_scenarios"
@@ -253,14 +282,19 @@ for enc in ("none", "amortized"):
 # The answer on this run, at the same autonomy (70 %) for both rows: the predictor hardly sees
 # the cones. With or without the VAE the car stops on a smaller share of the cone crashes than
 # of the crashes into walls and boxes, and on fewer of them than a random rule would: an
-# unfamiliar object is exactly where the method should worry, and here it does not
-# (chapter 8). The cone crashes are few (their number is printed above), so read the shares as
-# coarse.
+# unfamiliar object is exactly where the method should worry, and here it does not. With the
+# VAE it stops on even fewer of them than without it: reading the analogues, the predictor
+# sees less of a cone than in the raw image (the project's `obstacles` experiment measures
+# the same over three converged seeds, docs/results_obstacles.md). The cone crashes are few
+# (their number is printed above), so read the shares as coarse.
 
 # %% tags=["solution"]
 tut.claim("at 70 % autonomy, with and without the VAE, the car stops on a smaller share of the "
           "cone crashes than of the other crashes",
           all(v["cone crashes"] < v["other crashes"] for v in asks.values()), asks=asks)
+tut.claim("at 70 % autonomy it stops on a smaller share of the cone crashes with the VAE than "
+          "without it", asks["amortized"]["cone crashes"] < asks["none"]["cone crashes"],
+          asks=asks)
 tut.claim("at 70 % autonomy, with and without the VAE, it stops on a smaller share of the cone "
           "crashes than a random rule (1 - autonomy)",
           all(v["cone crashes"] < 1 - v["autonomy"] for v in asks.values()), asks=asks)
