@@ -22,6 +22,11 @@
 #
 # This chapter generates that data at the tutorial's scale (cached under `runs/tutorial/`),
 # draws one image per environment and one motion's labels, and counts the crashes.
+#
+# **Learning goals.** After this chapter you can
+# * say what one motion is: an image x*, 16 steering actions, 16 cumulative labels;
+# * read a crash rate and what the crashes hit from the data files;
+# * explain why the test environments share the training geometry (Sec. V-A).
 
 # %%
 import numpy as np

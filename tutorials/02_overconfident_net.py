@@ -25,6 +25,11 @@
 # A model that knows nothing should do no worse than the base rate; an overconfident one does.
 # Two more numbers per set: the expected calibration error (ECE) at 2 s, and the share of the
 # net's 2-s probabilities that are *confident*, below 0.1 or above 0.9.
+#
+# **Learning goals.** After this chapter you can
+# * score a predictor against the base rate with the label NLL;
+# * read calibration (ECE) and the share of confident probabilities in and out of distribution;
+# * explain why one network's output cannot say that an input is unfamiliar.
 
 # %%
 import numpy as np

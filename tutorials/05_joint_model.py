@@ -23,6 +23,11 @@
 # guide `amortized_guide` draws z from the VAE's encoder q(z | x*) and w from the family's
 # weight posterior. Here is the source, read from the installed package (so it cannot drift
 # from the code that ran):
+#
+# **Learning goals.** After this chapter you can
+# * read the method as one Pyro model: z -> x*, z -> x, (x, A, w) -> y;
+# * trace and replay the model on the guide's draws to look at the analogues;
+# * turn S sampled probability curves into a distribution over the time to collision.
 
 # %%
 import inspect

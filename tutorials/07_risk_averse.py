@@ -28,6 +28,11 @@
 # no std, sweeps mean - beta < 2 s; the NLL baseline stops when the VAE's NLL of x* is above a
 # threshold. A rule that stops on motions at random averts, on average, 1 - autonomy of the
 # crashes: every table below ends with that reference.
+#
+# **Learning goals.** After this chapter you can
+# * apply the rule mean - beta * std < 2 s and say when it is risk-averse (beta >= 0);
+# * read a sweep of beta as a ranking by (mean - 2) / std, and find each autonomy level's beta;
+# * compare rows against the random rule, with bootstrap intervals over motions.
 
 # %%
 import inspect

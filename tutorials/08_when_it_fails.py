@@ -27,6 +27,11 @@
 # distribution over analogues "should be broad, resulting in highly uncertain predictions"
 # (Sec. III-A). This chapter measures what happens on `test_all` at the tutorial's scale, and
 # then says where the method does fail.
+#
+# **Learning goals.** After this chapter you can
+# * test the method's assumption (Sec. III-A) when everything about the image is new;
+# * tell a gain of the mean from a gain of the spread;
+# * say where the method fails in the project's larger runs, and where to read it.
 
 # %%
 import numpy as np

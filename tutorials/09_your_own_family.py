@@ -21,6 +21,11 @@
 # integral of Sec. II).
 # It trains exactly like the deterministic family (its guide is the same point mass); only the
 # draws at prediction time differ.
+#
+# **Learning goals.** After this chapter you can
+# * write a weight-posterior family as a Pyro model and guide, and register it by name;
+# * check it with the contract kit (ppl_ood.testing.check_family);
+# * train it and run it with and without the VAE like a built-in family.
 
 # %%
 import numpy as np

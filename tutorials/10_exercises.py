@@ -17,6 +17,11 @@
 # cached models. Try your own before reading it. They revisit the time to collision and the
 # rule (paper Sec. III-D), the decoding of analogues (Sec. III-C), Bayes by backprop (one of
 # the weight posteriors of Sec. V) and unfamiliar obstacles (Sec. V-B).
+#
+# **Learning goals.** After this chapter you can
+# * change one thing at a time and answer a question with the run (TTC method, decoding, BBB);
+# * write a scenario TOML with unfamiliar objects and measure what the car does among them;
+# * use the random rule as the reference of every crashes-averted number.
 
 # %%
 import numpy as np
