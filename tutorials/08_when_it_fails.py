@@ -96,9 +96,12 @@ tut.say("test_all, crashes averted on the mean over 50-90 % autonomy: "
 #   best rule on those crashes (docs/results_obstacles.md): reading the analogues, the
 #   predictors stop for fewer cones than reading the raw image. Chapter 10's fourth exercise
 #   builds such a scenario at the tutorial's scale.
-# * **Trained to convergence**, on `test_all`, two of the four families lose crashes averted
-#   with the VAE (docs/results_textures.md), and docs/generative.md measures that it is the
-#   VAE's longer training that changes the result there.
+# * **Not robustly on `test_all`.** Trained to convergence, the VAE's gain on `test_all` has
+#   come out with either sign: every family gained in the latest three-seed run, two of the
+#   four lost in one made on another kind of CPU (docs/results_textures.md), and
+#   docs/generative.md measures that the VAE's training length alone can flip it. And there
+#   every row, with the VAE or without, is reached with beta < 0: not where the paper's
+#   risk-averse claim can be judged.
 #
 # The spread the paper expects (Sec. III-A: broad analogues, uncertain predictions) is there
 # for the bootstrap with the VAE (its median TTC std, printed below, is larger on `test_all`
