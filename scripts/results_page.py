@@ -364,13 +364,17 @@ def claims_file(metrics: dict, run: Path) -> dict:
     }
 
 
-def compact_table(named: list[tuple[str, list[dict]]]) -> list[str]:
+def compact_table(
+    named: list[tuple[str, list[dict]]], headline: dict[str, str] | None = None
+) -> list[str]:
     """The README's table: a row per claim and set, a column per run.
 
     ``named``: (column label, the run's claim records) pairs (:func:`claim_records`, or the
     ``claims`` of a stored :data:`CLAIMS_FILE`). Each cell holds the verdict where beta >= 0
     (with its levels), then on the whole curve; "–" where the run has no such set
-    (``python scripts/results_page.py --readme-table CLAIMS.json ...`` prints it).
+    (``python scripts/results_page.py --readme-table CLAIMS.json[:SET] ...`` prints it).
+    ``headline``: column label -> the one set of that run the table shows (with ``train`` for
+    the claim about the training environments); the rows are then one per claim.
     """
     labels = [label for label, _ in named]
     cells: dict[tuple[str, str], dict[str, str]] = {}  # (claim, set) -> run -> verdicts
@@ -378,15 +382,24 @@ def compact_table(named: list[tuple[str, list[dict]]]) -> list[str]:
         for r in records:
             if r["crashes"] != "all crashes":  # the front page: all crashes; the rest on the page
                 continue
+            if headline and label in headline and r["set"] not in (headline[label], "train"):
+                continue
             averse = _verdict(r["averse"])
             if r["averse"] is not None:
                 averse += f" at {r['levels']}"
             if r.get("testable"):  # "1 of 4 families testable" -> "1/4 families"
                 short = r["testable"].replace(" of ", "/").replace(" testable", "")
                 averse += f" ({short.replace(' + VAE rows', ' rows')})"
-            cells.setdefault((r["claim"], r["where"]), {})[label] = (
+            where = "one set" if headline and label in headline else r["where"]
+            cells.setdefault((r["claim"], where), {})[label] = (
                 f"{averse}; whole curve {_verdict(r['whole'])}"
             )
+    if headline:  # a row per claim: the set is in each column's label
+        lines = ["| claim (all crashes) | " + " | ".join(labels) + " |",
+                 "|:--|" + "|".join(":--" for _ in labels) + "|"]  # fmt: skip
+        for (claim, _), by in cells.items():
+            lines.append(f"| {claim} | " + " | ".join(by.get(lb, "–") for lb in labels) + " |")
+        return lines
     lines = [
         "| claim | set (all crashes) | " + " | ".join(labels) + " |",
         "|:--|:--|" + "|".join(":--" for _ in labels) + "|",
@@ -520,17 +533,30 @@ def main(argv: list[str] | None = None) -> int:
         nargs="*",
         type=Path,
         default=None,
-        metavar="CLAIMS",
+        metavar="CLAIMS[:SET]",
         help="print the README's table of claims (where beta >= 0, and on the whole curve) "
-        f"from stored {CLAIMS_FILE} files (columns in their order, labelled by experiment), "
-        "or, with none named, from the runs given",
+        f"from stored {CLAIMS_FILE} files (columns in their order, labelled by experiment; "
+        "':SET' shows only that set of the run, and train), or, with none named, from the "
+        "runs given",
     )
     ns = parser.parse_args(argv)
     if ns.readme_table and not ns.runs:  # the table alone, from committed claims records
-        stored = [json.loads(p.read_text()) for p in ns.readme_table]
-        named = [(f"`{c['experiment']}`, {len(c['seeds'])} {c['preset']} seed"
-                  + ("s" if len(c["seeds"]) != 1 else ""), c["claims"]) for c in stored]
-        print("\n".join(compact_table(named)))
+        named, headline = [], {}
+        for arg in ns.readme_table:
+            path, _, set_name = str(arg).partition(":")
+            c = json.loads(Path(path).read_text())
+            n = len(c["seeds"])
+            seeds = f"{n} {c['preset']} seed" + ("s" if n != 1 else "")
+            label = (f"`{c['experiment']}` (`{set_name}`; {seeds})" if set_name
+                     else f"`{c['experiment']}`, {seeds}")  # fmt: skip
+            sets = {r["set"] for r in c["claims"]}
+            if set_name and set_name not in sets:
+                parser.error(f"--readme-table {arg}: {path} has no set {set_name!r} "
+                             f"(its sets: {sorted(sets)})")
+            named.append((label, c["claims"]))
+            if set_name:
+                headline[label] = set_name
+        print("\n".join(compact_table(named, headline or None)))
         return 0
     runs = list(ns.runs)
     out = ns.out
