@@ -5,7 +5,7 @@ turns the decoder's raw output into the distribution of every pixel; its default
 ``discretized_logistic`` (:class:`DiscretizedLogistic`), is a probability mass function over the 256
 levels of an 8-bit image (PixelCNN++, Salimans et al. 2017), so :math:`-\log p_\theta(x \mid z)` and
 the VAE's NLL are in nats per stored image. :class:`PixelScale` says where the scale comes from
-(learned per colour channel, or predicted per pixel by the decoder).
+(learned per colour channel, predicted per pixel by the decoder, or fixed per colour channel).
 
 For a pixel value :math:`x = k / 255` and a logistic with location :math:`\mu` and scale
 :math:`s` (:math:`\sigma` the logistic sigmoid, :math:`\delta = 1/510` half a bin):
@@ -50,6 +50,14 @@ class PixelScale(str, Enum):
     on the ``textures`` data after 5 epochs (validation split): 12 % lower NLL than
     ``channel``, but a sharper posterior p(z | x*) that MCMC mixed worse on (R-hat 1.36 against
     1.14 on 4 images) and no better predictions from decoded images."""
+
+    FIXED = "fixed"
+    """One log-scale per colour channel held at the VAE's ``init_log_scale`` (a constant buffer,
+    never trained; it is saved with the checkpoint): the Gaussian with a fixed variance, whose
+    reconstruction term is a weighted squared error. At the default ``init_log_scale`` of -3 the
+    scale is exp(-3) = 0.050 of the [0, 1] range (about 13 of the 255 levels). A fixed
+    log-scale must be at least ``MIN_LOG_SCALE``: below it a level's bin holds all the mass of
+    the logistic and the Gaussian's density diverges."""
 
 
 class DiscretizedLogistic(dist.TorchDistribution):
@@ -121,8 +129,9 @@ class PixelLikelihood:
 
     Class attributes:
         name: The registered name.
-        has_scale: Whether it takes a log-scale (then the VAE learns one per channel, or per
-            pixel with ``pixel_scale = "pixel"``); ``False``: the decoder output alone.
+        has_scale: Whether it takes a log-scale (then the VAE learns one per channel, predicts
+            one per pixel with ``pixel_scale = "pixel"`` or holds one fixed per channel with
+            ``pixel_scale = "fixed"``); ``False``: the decoder output alone.
     """
 
     name: str = ""

@@ -23,7 +23,7 @@ odd sizes exactly.
 Pixel likelihoods (a registered :class:`PixelLikelihood`); the default, ``discretized_logistic``, is
 a probability mass function over the 256 levels of an 8-bit image, so ``-log p(x)`` is a real
 negative log-likelihood of the stored image in nats (:meth:`VAE.nll`, importance-sampled). Its scale
-is learned per colour channel or predicted per pixel (:class:`PixelScale`).
+is learned per colour channel, predicted per pixel or fixed per channel (:class:`PixelScale`).
 """
 
 from __future__ import annotations
@@ -112,11 +112,13 @@ class VAE(nn.Module):
         latent_dim: Number of latents (32 in the paper).
         likelihood: The registered name of the pixel likelihood (:class:`PixelLikelihood`).
         channels: Filters of the three encoder convs (the decoder mirrors them).
-        init_log_scale: Initial per-channel log-scale of the logistic / Gaussian likelihood.
+        init_log_scale: Initial per-channel log-scale of the logistic / Gaussian likelihood
+            (with ``pixel_scale = "fixed"``, the log-scale itself, never trained).
         pyro_name: Prefix of this module's parameters in Pyro's param store.
         pixel_scale: :class:`PixelScale` (or its name): one learned scale per colour channel
-            (default) or a scale per pixel predicted by the decoder. Ignored by
-            ``continuous_bernoulli``, which has no scale.
+            (default), a scale per pixel predicted by the decoder, or one fixed scale per colour
+            channel (``fixed``: a constant buffer at ``init_log_scale``, not a parameter).
+            Ignored by ``continuous_bernoulli``, which has no scale.
         kl_weight: Weight :math:`\beta` of the KL term in the training ELBO (a beta-VAE,
             Higgins et al. 2017): the site ``z`` is scaled by it in :meth:`model` and
             :meth:`guide`. 1 (default) is the plain ELBO; the NLL (:meth:`nll`) always uses the
@@ -126,7 +128,8 @@ class VAE(nn.Module):
         UnknownNameError: For an unknown ``likelihood`` or ``pixel_scale`` (lists the names).
         ValueError: For a ``latent_dim`` or channel count outside the bounds of
             :func:`~ppl_ood.models.validate.validate_vae_config` (checked before any module is
-            built), or a ``kl_weight`` or ``init_log_scale`` that is not finite.
+            built), a ``kl_weight`` or ``init_log_scale`` that is not finite, or a fixed scale
+            (``pixel_scale = "fixed"``) whose ``init_log_scale`` is below ``MIN_LOG_SCALE``.
     """
 
     def __init__(
@@ -155,10 +158,19 @@ class VAE(nn.Module):
         c = IMAGE_CHW[0]
         self.encoder = _Encoder(self.latent_dim, self.channels, self.channels[2] * 5 * 8)
         self.decoder = _Decoder(self.latent_dim, self.channels, 2 * c if self._per_pixel else c)
+        start = torch.full((IMAGE_CHW[0], 1, 1), self.init_log_scale)  # (3, 1, 1)
         if not has_scale:
             self.log_scale = None
+        elif self.pixel_scale is PixelScale.FIXED:
+            if self.init_log_scale < MIN_LOG_SCALE:
+                raise ValueError(
+                    f"init_log_scale: a fixed pixel scale must be at least MIN_LOG_SCALE "
+                    f"({MIN_LOG_SCALE}), got {self.init_log_scale}; pass a larger init_log_scale "
+                    "or pixel_scale='channel' to learn the scale"
+                )
+            self.register_buffer("log_scale", start)  # saved with the weights, never trained
         else:
-            self.log_scale = nn.Parameter(torch.full((IMAGE_CHW[0], 1, 1), self.init_log_scale))
+            self.log_scale = nn.Parameter(start)
 
     # ----------------------------------------------------------------- config
     def config(self) -> dict:
@@ -249,7 +261,7 @@ class VAE(nn.Module):
             num_data: Size ``N`` of the full data set; the minibatch is scaled by ``N / B``.
         """
         bind_module(self.pyro_name, self.decoder, prefix="decoder.")
-        if self.log_scale is not None:
+        if isinstance(self.log_scale, nn.Parameter):  # a fixed scale is a buffer: not trained
             bind_param(f"{self.pyro_name}$$$log_scale", self.log_scale)
         b = x.shape[0]
         with data_plate(b, num_data):

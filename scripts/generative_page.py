@@ -1,15 +1,18 @@
 r"""Write docs/generative.md, the generative-model study, from its study folders.
 
-Reads each swap study's ``swap.json`` (``scripts/swap_models.py``; sealed) and the
-reconstruction figures of its pairings, and writes the page: per experiment, which side of the
-training length (the VAE or the predictors) moves what the VAE adds, in tables written by
-:func:`ppl_ood.experiment.swap.swap_markdown`, and each VAE's reconstructions. Figures are
-copied under the page's folder (``generative/<experiment>/``).
+Section 1 reads each swap study's ``swap.json`` (``scripts/swap_models.py``; sealed) and the
+reconstruction figures of its pairings: per experiment, which side of the training length (the
+VAE or the predictors) moves what the VAE adds, in tables written by
+:func:`ppl_ood.experiment.swap.swap_markdown`, and each VAE's reconstructions. Section 2 reads
+each variant study's ``variants.json`` (``scripts/vae_variants.py``; sealed): the variants'
+selection columns with the chosen one marked, what the VAE adds per test set, the TTC-std
+ratios (:func:`ppl_ood.experiment.variants.variants_markdown`), and the reconstructions.
+Figures are copied under the page's folder (``generative/<experiment>/``).
 
 Usage::
 
     python scripts/generative_page.py runs/swap/textures runs/swap/building \
-        --out docs/generative.md
+        --variants runs/variants/textures --out docs/generative.md
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from ppl_ood.experiment import variants as var
 from ppl_ood.experiment.swap import effects, read_study, swap_markdown
 
 INTRO = """\
@@ -48,6 +52,56 @@ full table, with betas, the random rule and intervals, is `table.md` in its fold
 """
 
 
+VARIANTS_INTRO = """\
+## 2. Which generative model? Variants of the VAE, measured through the experiment
+
+Each variant changes only the `[vae]` table of one finished run (the base run): the pixel
+likelihood (discretized logistic with a per-pixel or per-channel scale, Gaussian with a learned
+or a fixed per-channel scale, continuous Bernoulli), the KL weight (1, 2, 4), the latent size
+(32, 16), decoding by sample or by mean (`scripts/vae_variants.py`,
+`ppl_ood/experiment/variants.py`). The base run's predictors are copied, never retrained (they
+read raw images); each variant's VAE is trained by the run's own training stage (one whose
+training settings equal another's, such as `decode = "mean"`, is reused), then the run's own
+prediction stage and report on the encoders `none` and `amortized`. The selection rule was fixed
+in code before any study ran and reads validation motions of the training environments only:
+its columns come first, the chosen variant in bold. Then, per test set and family, what the
+VAE adds (+ VAE minus without, points of crashes averted) at the operating points both rows
+reach with beta >= 0 and, in brackets, over the whole curve, and the + VAE row's TTC-std ratio
+(unfamiliar set / training environments). Each variant's folder holds its full `table.md`.
+"""
+
+
+def _variants_section(folder: Path, out: Path) -> list[str]:
+    """The part of section 2 of one variant study: command, tables, figures."""
+    study = var.read_study(folder)
+    m = study["machine"]
+    names = ",".join(var.order(study))
+    parts = [
+        f"`python scripts/vae_variants.py --base {study['base_run']} --out {folder} --seed "
+        f"{study['seed']} --variants {names}` at commit {study.get('commit', 'unknown')[:7]} on "
+        f"{m['cpu']} ({m['cpus']} CPUs; torch {m['torch']}).\n",
+        "\n".join(var.variants_markdown(study)),
+    ]
+    dest = out.parent / "generative" / study["experiment"] / "variants"
+    dest.mkdir(parents=True, exist_ok=True)
+    if (folder / "reconstructions.png").is_file():
+        shutil.copyfile(folder / "reconstructions.png", dest / "reconstructions.png")
+        rel = (dest / "reconstructions.png").relative_to(out.parent).as_posix()
+        parts.append(f"Every variant's reconstruction of the same images, one draw each, decoded "
+                     f"as the variant decodes ({study['experiment']}):\n")
+        parts.append(f"![{study['experiment']} variants' reconstructions]({rel})\n")
+    for name in var.order(study):
+        r = study["variants"][name]
+        src = folder / r["figure"] if "figure" in r else None
+        if src is not None and src.is_file():
+            target = dest / f"reconstructions_{r['folder']}.png"
+            shutil.copyfile(src, target)
+            rel = target.relative_to(out.parent).as_posix()
+            parts.append(f"- {name}: [two reconstructions per image]({rel})")
+    parts.append("")
+    return parts
+
+
 def _verdict(study: dict) -> list[str]:
     """One line per set: which side moves + VAE's mean crashes averted more (computed)."""
     out = []
@@ -61,13 +115,16 @@ def _verdict(study: dict) -> list[str]:
     return out
 
 
-def build_page(folders: list[Path], out: Path, notes: Path | None = None) -> str:
+def build_page(
+    folders: list[Path], out: Path, notes: Path | None = None, variants: list[Path] = (),
+) -> str:  # fmt: skip
     """Write the page to ``out`` (figures under ``out``'s folder ``generative/``); return it.
 
-    ``notes``: an optional Markdown file (how the runs were made, what the numbers show) put
-    after the tables.
+    ``folders``: swap studies (section 1); ``variants``: variant studies (section 2); a section
+    without studies is left out. ``notes``: an optional Markdown file (how the runs were made,
+    what the numbers show) put after the tables.
     """
-    parts = [INTRO, SWAP_INTRO]
+    parts = [INTRO] + ([SWAP_INTRO] if folders else [])
     for folder in folders:
         study = read_study(folder)
         m = study["machine"]
@@ -92,6 +149,10 @@ def build_page(folders: list[Path], out: Path, notes: Path | None = None) -> str
                 rel = (dest / name).relative_to(out.parent).as_posix()
                 parts.append(f"The {lab} VAE's reconstructions ({study['experiment']}):\n")
                 parts.append(f"![{study['experiment']} {lab} VAE reconstructions]({rel})\n")
+    if variants:
+        parts.append(VARIANTS_INTRO)
+    for folder in variants:
+        parts += _variants_section(Path(folder), out)
     if notes is not None:
         parts.append(notes.read_text())
     page = "\n".join(parts)
@@ -105,9 +166,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folders", type=Path, nargs="*", help="swap study folders (swap.json)")
     ap.add_argument("--out", type=Path, default=Path("docs/generative.md"), help="the page")
+    ap.add_argument("--variants", type=Path, action="append", default=[],
+                    help="a variant study folder (variants.json; repeatable): section 2")
     ap.add_argument("--notes", type=Path, default=None, help="Markdown to include (optional)")
     ap.add_argument("--tiny", action="store_true",
-                    help="a tiny study first (scripts/swap_models.py --tiny; the smoke test)")
+                    help="tiny studies first (scripts/swap_models.py --tiny, then "
+                    "scripts/vae_variants.py on its longer run; the smoke test)")
     args = ap.parse_args(argv)
     if args.tiny:
         import subprocess
@@ -119,10 +183,19 @@ def main(argv: list[str] | None = None) -> int:
             check=True, capture_output=True,
         )  # fmt: skip
         args.folders.append(study)
-    if not args.folders:
-        ap.error("pass swap study folders (made by scripts/swap_models.py), or --tiny")
+        variants = args.out.parent / "tiny-variants"
+        subprocess.run(
+            [sys.executable, str(Path(__file__).with_name("vae_variants.py")), "--base",
+             str(study / "tiny" / "long"), "--variants", "default,decode-mean", "--no-progress",
+             "--workers", "1", "--out", str(variants)],
+            check=True, capture_output=True,
+        )  # fmt: skip
+        args.variants.append(variants)
+    if not args.folders and not args.variants:
+        ap.error("pass swap study folders (scripts/swap_models.py), --variants STUDY "
+                 "(scripts/vae_variants.py), or --tiny")
     try:
-        build_page(args.folders, args.out, args.notes)
+        build_page(args.folders, args.out, args.notes, args.variants)
     except ValueError as err:
         print(f"generative_page.py: error: {err}", file=sys.stderr)
         return 2

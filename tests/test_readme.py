@@ -143,3 +143,26 @@ def test_data_page_holds_the_tested_scenario_file():
         and any(getattr(t, "id", None) == "README_TOML" for t in node.targets)
     )
     assert toml in code_blocks((ROOT / "docs" / "data.md").read_text(), "toml")
+
+
+#: The comment above the README's claims table naming the records it is printed from.
+TABLE_SOURCE = re.compile(
+    r"<!-- claims table: python scripts/results_page.py --readme-table (.+?) -->"
+)
+
+
+def test_the_readme_claims_table_is_the_one_its_committed_records_print():
+    """The front page's table is regenerated, not edited: it equals what the records print."""
+    text = README.read_text()
+    m = TABLE_SOURCE.search(text)
+    assert m, "README.md: put the claims table's command in a '<!-- claims table: ... -->' line"
+    args = m.group(1).split()
+    for arg in args:
+        assert (ROOT / arg.partition(":")[0]).is_file(), f"{arg}: no such claims record"
+    printed = subprocess.run(
+        [sys.executable, "scripts/results_page.py", "--readme-table", *args],
+        cwd=ROOT, capture_output=True, text=True, check=True,
+    ).stdout.strip()  # fmt: skip
+    after = text[m.end():].lstrip("\n")
+    table = "\n".join(after.split("\n\n", 1)[0].splitlines())
+    assert table == printed, "README.md: rerun the command in its claims-table comment"

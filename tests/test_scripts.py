@@ -21,6 +21,7 @@ TINY_ARGS: dict[str, list[str]] = {
     "compare_vae.py": ["--tiny"],
     "results_page.py": ["--tiny"],
     "swap_models.py": ["--tiny", "--workers", "1", "--no-progress"],
+    "vae_variants.py": ["--tiny", "--workers", "1", "--no-progress"],
     "generative_page.py": ["--tiny"],
 }
 
@@ -37,7 +38,8 @@ def test_every_script_is_listed():
 #: parts are the families' and encoders' own tests; compare_vae is tests/test_compare_vae.py;
 #: the swap study and its page are tests/test_swap.py): kept out of CI to hold the suite
 #: within 6 minutes on 2 cores (`pytest -m slow` runs them).
-SLOW_SCRIPTS = {"bench_models.py", "compare_vae.py", "swap_models.py", "generative_page.py"}
+SLOW_SCRIPTS = {"bench_models.py", "compare_vae.py", "swap_models.py", "generative_page.py",
+                "vae_variants.py"}
 
 
 @pytest.mark.parametrize(

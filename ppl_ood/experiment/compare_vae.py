@@ -101,6 +101,19 @@ def nll_bits_per_dim(vae, images, num_samples: int, seed: int) -> float:
     return float((nll.mean() + shift) / (dims * math.log(2.0)))
 
 
+def validation_scores(vae, judge, val, nll_samples: int, samples: int, seed: int) -> dict:
+    """The selection columns of a VAE on validation motions ``val`` (a ``Motions``).
+
+    ``val_bits_per_dim`` (:func:`nll_bits_per_dim`, ``nll_samples`` importance samples),
+    ``val`` (:func:`fidelity` of ``judge``, ``samples`` Monte Carlo samples) and ``num_val``.
+    """
+    return {
+        "num_val": len(val),
+        "val_bits_per_dim": nll_bits_per_dim(vae, val.images, nll_samples, seed),
+        "val": fidelity(vae, judge, val.images, val.actions, val.collided, samples, seed),
+    }
+
+
 def setting_task(spec: dict) -> dict:
     """Train (or resume, or reuse) one setting's VAE and measure it; write its metrics file."""
     import torch
@@ -142,9 +155,7 @@ def setting_task(spec: dict) -> dict:
         "stopped_early": rec["stopped_early"],
         "train_seconds": rec["seconds"],
         "val_losses": rec["val_losses"],
-        "num_val": len(val),
-        "val_bits_per_dim": nll_bits_per_dim(vae, val.images, spec["nll_samples"], seed),
-        "val": fidelity(vae, judge, val.images, val.actions, val.collided, spec["samples"], seed),
+        **validation_scores(vae, judge, val, spec["nll_samples"], spec["samples"], seed),
     }
     for name, files in spec["tests"].items():
         m = load_rows(files["files"], files["indices"])
@@ -286,6 +297,30 @@ def compare_vaes(
     return report
 
 
+#: Validation AUROCs within this of the best count as tied (the lower validation NLL wins).
+FIDELITY_TIE = 0.01
+
+
+def best_by_fidelity(scores: dict[str, tuple[float, float]], tie: float = FIDELITY_TIE) -> str:
+    """The name of the highest validation AUROC; within ``tie`` of it, the lowest NLL.
+
+    Args:
+        scores: name -> ``(validation AUROC, validation NLL in bits/dim)``. A name whose AUROC
+            or NLL is not a number (NaN: no crash among the validation motions, a diverged
+            model) is never chosen; among equal NLLs the first name wins.
+        tie: AUROCs within this of the best count as tied.
+
+    Raises:
+        ValueError: If no name has both numbers.
+    """
+    ok = {n: (a, b) for n, (a, b) in scores.items() if not (math.isnan(a) or math.isnan(b))}
+    if not ok:
+        raise ValueError(f"scores: no candidate has a validation AUROC and NLL ({list(scores)})")
+    best = max(a for a, _ in ok.values())
+    near = [n for n, (a, _) in ok.items() if a >= best - tie]
+    return min(near, key=lambda n: ok[n][1])
+
+
 def choose_setting(results: dict[str, dict]) -> dict:
     """The default by the validation criteria.
 
@@ -294,12 +329,10 @@ def choose_setting(results: dict[str, dict]) -> dict:
     validation NLL.
     """
     results = {n: r for n, r in results.items() if "failed" not in r}
-    best = max(max(r["val"]["auroc_sample"], r["val"]["auroc_mean"]) for r in results.values())
-    near = {
-        n: r for n, r in results.items()
-        if max(r["val"]["auroc_sample"], r["val"]["auroc_mean"]) >= best - 0.01
-    }  # fmt: skip
-    name = min(near, key=lambda n: near[n]["val_bits_per_dim"])
+    name = best_by_fidelity({
+        n: (max(r["val"]["auroc_sample"], r["val"]["auroc_mean"]), r["val_bits_per_dim"])
+        for n, r in results.items()
+    })  # fmt: skip
     v = results[name]["val"]
     decode = "sample" if v["auroc_sample"] >= v["auroc_mean"] - 0.005 else "mean"
     return {

@@ -41,7 +41,12 @@ TRAINING_LENGTH = ("preset", "predictor_epochs", "encoders", "encoder_options", 
 STUDY_FILE = "swap.json"
 
 
-def _layout(root: Path) -> tuple[RunLayout, dict]:
+def run_layout(root: Path) -> tuple[RunLayout, dict]:
+    """The layout of a run folder of ``ppl-ood reproduce`` and its sealed ``config.json``.
+
+    Raises:
+        ValueError: If ``root`` holds no run (no ``config.json``), or its config is edited.
+    """
     root = Path(root)
     if not (root / "config.json").is_file():
         raise ValueError(f"runs: {root} holds no run of `ppl-ood reproduce` (no config.json)")
@@ -80,7 +85,7 @@ def check_pairable(a: Path, b: Path, seed: int) -> dict:
             in anything but :data:`TRAINING_LENGTH` and the VAE's ``epochs``, or the motions
             files differ.
     """
-    (la, ca), (lb, cb) = _layout(a), _layout(b)
+    (la, ca), (lb, cb) = run_layout(a), run_layout(b)
     for root, conf in ((a, ca), (b, cb)):
         if seed not in conf.get("seeds", []):
             raise ValueError(
@@ -138,7 +143,7 @@ def stored_config(stored: dict, **changes) -> ExperimentConfig:
     return cfg
 
 
-def _copy_checkpoint(src: Path, dst: Path) -> None:
+def copy_checkpoint(src: Path, dst: Path) -> None:
     """Copy a finished checkpoint folder (without its ``resume/`` state or lock files)."""
     if not (src / "meta.json").is_file():
         raise ValueError(f"runs: {src} is not a finished checkpoint (no meta.json)")
@@ -149,10 +154,21 @@ def _copy_checkpoint(src: Path, dst: Path) -> None:
     tmp.rename(dst)
 
 
-def _same_checkpoint(src: Path, dst: Path) -> bool:
+def same_checkpoint(src: Path, dst: Path) -> bool:
+    """Whether ``dst`` is a checkpoint folder with the weights of ``src``."""
     from ppl_ood.checkpoint import checkpoint_sha256
 
     return dst.is_dir() and checkpoint_sha256(dst) == checkpoint_sha256(src)
+
+
+def copy_motions(src: RunLayout, dst: RunLayout, envs) -> None:
+    """Copy the motions files of ``envs`` from run folder ``src`` to ``dst`` (missing ones only)."""
+    for env in dict.fromkeys(envs):
+        d = dst.data_file(env)
+        if not d.is_file():
+            d.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src.data_file(env), d.with_suffix(".partial"))
+            d.with_suffix(".partial").rename(d)
 
 
 def swap_run(
@@ -182,23 +198,18 @@ def swap_run(
     out.mkdir(parents=True, exist_ok=True)
     with output_lock(out, "out", "swap_run"):
         run.write_config()  # refuses a folder of other settings
-        for env in dict.fromkeys((*cfg.train_envs, *cfg.test_envs)):
-            dst = run.data_file(env)
-            if not dst.is_file():
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(src_pred.data_file(env), dst.with_suffix(".partial"))
-                dst.with_suffix(".partial").rename(dst)
+        copy_motions(src_pred, run, (*cfg.train_envs, *cfg.test_envs))
         models = [("vae", src_vae)] + [(f, src_pred) for f in cfg.families]
         for model, src in models:
             s, d = src.checkpoint(seed, model), run.checkpoint(seed, model)
-            if not _same_checkpoint(s, d):  # another pairing's model: replace it
+            if not same_checkpoint(s, d):  # another pairing's model: replace it
                 d.parent.mkdir(parents=True, exist_ok=True)
-                _copy_checkpoint(s, d)
+                copy_checkpoint(s, d)
         run.predict(seed)  # each prediction file is checked against its request (model hashes)
         return write_report(run, latent_map=False)  # the VAE's own run has its map
 
 
-def _row_summary(metrics: dict, eval_set: str, row: Row) -> dict:
+def row_summary(metrics: dict, eval_set: str, row: Row) -> dict:
     """Crashes averted (mean over levels; over the beta >= 0 levels), AUROC, TTC std of a row."""
     s = metrics["sets"][eval_set]
     table = next(r for r in s["table"]["rows"] if r["method"] == row.label)
@@ -255,8 +266,8 @@ def swap_study(
             for eval_set in metrics["sets"]:
                 rows[eval_set] = {
                     fam: {
-                        "with_vae": _row_summary(metrics, eval_set, Row(fam, "amortized")),
-                        "without": _row_summary(metrics, eval_set, Row(fam)),
+                        "with_vae": row_summary(metrics, eval_set, Row(fam, "amortized")),
+                        "without": row_summary(metrics, eval_set, Row(fam)),
                     }
                     for fam in cfg["families"]
                 }

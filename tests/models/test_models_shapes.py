@@ -62,6 +62,30 @@ def test_vae_per_pixel_scale_varies_and_is_floored():
     assert VAE(channels=(4, 4, 4), pixel_scale="channel").decoder.deconv3.out_channels == 3
 
 
+def test_vae_fixed_scale_is_a_constant_buffer():
+    import math
+
+    from ppl_ood.inference.svi import TrainConfig, train_vae
+    from ppl_ood.models.vae import MIN_LOG_SCALE
+
+    vae = VAE(likelihood="gaussian", pixel_scale="fixed", channels=(4, 4, 4), init_log_scale=-2.0)
+    assert "log_scale" in dict(vae.named_buffers())
+    assert "log_scale" not in dict(vae.named_parameters())
+    assert vae.decoder.deconv3.out_channels == 3  # no per-pixel scale channels
+    lik = vae.likelihood(torch.randn(2, 32)).base_dist
+    assert torch.allclose(lik.scale, torch.full_like(lik.scale, math.exp(-2.0)))
+    x, _ = _batch(8)
+    before = {k: v.clone() for k, v in vae.state_dict().items()}
+    train_vae(vae, type("M", (), {"images": x})(), type("M", (), {"images": x[:2]})(),
+              TrainConfig(epochs=2, batch_size=4, lr=0.05, progress=False, nll_samples=2))
+    assert torch.equal(vae.log_scale, before["log_scale"])  # the fixed scale did not train
+    assert not torch.equal(vae.decoder.fc.weight, before["decoder.fc.weight"])  # the rest did
+    assert not any("log_scale" in n for n in pyro.get_param_store().keys())
+    with pytest.raises(ValueError, match="init_log_scale: a fixed pixel scale must be at least"):
+        VAE(pixel_scale="fixed", init_log_scale=MIN_LOG_SCALE - 1.0)
+    VAE(pixel_scale="channel", init_log_scale=MIN_LOG_SCALE - 1.0)  # a learned one may start low
+
+
 def test_vae_pyro_sites():
     vae = VAE()
     x, _ = _batch()

@@ -66,7 +66,8 @@ def test_bad_labels_and_vae_arguments():
         validate_batch(x, a, torch.zeros(2, 8))
     with pytest.raises(ValueError, match="collided: batch size 3 does not match"):
         validate_batch(x, a, torch.zeros(3, 16))
-    with pytest.raises(UnknownNameError, match=r"pixel_scale: unknown name 'row'.*channel, pixel"):
+    with pytest.raises(UnknownNameError,
+                       match=r"pixel_scale: unknown name 'row'.*channel, fixed, pixel"):
         VAE(pixel_scale="row")
     with pytest.raises(ValueError, match="latent_dim: must be a positive integer"):
         VAE(latent_dim=0)
