@@ -66,6 +66,7 @@ def test_each_chapter_is_a_percent_script_that_opens_with_the_science(name):
     assert "format_name: percent" in text and text.count("# %%") >= 3
     first_markdown = text.split("# %% [markdown]", 1)[1].split("# %%", 1)[0]
     assert re.search(r"Sec\. [IVX]+", first_markdown), f"{name}: cite the paper's sections"
+    assert "**Learning goals.**" in first_markdown, f"{name}: open with its learning goals"
     assert f'chapter("{name}")' in text
     assert "tut.claim(" in text, f"{name}: state at least one claim"
 

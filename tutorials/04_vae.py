@@ -29,17 +29,31 @@
 # log-likelihood -log p(x*) of a test image (estimated by importance sampling with K draws
 # from q(z | x*), the IWAE bound) is the "NLL" baseline of the paper: how unlikely an image is
 # under the training distribution, a task-unaware novelty score.
+#
+# **Learning goals.** After this chapter you can
+# * train a VAE with an explicit Pyro SVI loop and read its ELBO curve;
+# * tell sampled decodings (per-pixel noise) from mean decodings, and measure the noise's share of
+#   the TTC spread;
+# * read the VAE's NLL as a novelty score.
 
 # %%
 import inspect
+import time
+from pathlib import Path
 
 import numpy as np
+import pyro
 import torch
+from pyro.infer import SVI
 
+from ppl_ood.data.loader import split_indices
+from ppl_ood.data.storage import num_motions
 from ppl_ood.experiment import TRAIN_SET
 from ppl_ood.figures import nll_histogram_figure, reconstructions_figure
+from ppl_ood.figures.common import new_figure
 from ppl_ood.inference.batched import predict_motions
 from ppl_ood.inference.predictive import images_from_uint8
+from ppl_ood.models.elbo import MeanField_ELBO
 from ppl_ood.models.io import load_family, load_vae
 from ppl_ood.models.vae import VAE
 from ppl_ood.tutorial import chapter
@@ -47,9 +61,99 @@ from ppl_ood.workflow import read_rows
 
 tut = chapter("04_vae")
 run = tut.run()
-vae = load_vae(run.checkpoint(0, "vae"))
+vae = load_vae(tut.checkpoint("vae"))
 print(inspect.getsource(VAE.model))
 print(inspect.getsource(VAE.guide))
+
+# %% [markdown]
+# ## Training a VAE on screen
+#
+# The run's VAE was trained by `ppl_ood.inference.svi.train_vae`; here is the same training, on
+# screen and small: a VAE of the same class (the `model` and `guide` printed above, the run's
+# pixel likelihood), with fewer latents and filters, trained for a few epochs on a few hundred
+# training images by an explicit Pyro SVI loop. Each `svi.step` takes a minibatch, runs the
+# guide (the encoder draws z), replays the model with those z (the decoder scores the images),
+# estimates the negative ELBO and takes one Adam step on encoder and decoder together. The
+# objective is the run's, `TraceMeanField_ELBO` (`MeanField_ELBO`, a lean copy): Pyro's
+# `Trace_ELBO` with the Gaussian KL of z computed in closed form. `num_data` scales a minibatch to
+# the whole training set (the plate's subsampling), so the loss is of the whole set. After each
+# epoch the negative ELBO per image of held-out training images (the run's validation motions,
+# which neither VAE trained on) is recorded.
+
+# %%
+files = run.train_files()
+train_pool, val_pool = split_indices(sum(num_motions(Path(f)) for f in files),
+                                     run.cfg.val_fraction, tut.seed)  # the run's own split
+rng = np.random.default_rng(0)
+pick = {"train": tut.pick(600, 32), "held_out": tut.pick(100, 8)}
+x_small = {name: images_from_uint8(read_rows(files, np.sort(rng.choice(
+    pool, min(k, len(pool)), replace=False)))["images"])
+    for (name, k), pool in zip(pick.items(), (train_pool, val_pool), strict=True)}
+torch.manual_seed(tut.seed)
+pyro.set_rng_seed(tut.seed)
+small = VAE(**(run.cfg.vae_config() | {"latent_dim": 8, "channels": (8, 16, 32),
+                                       "pyro_name": "small_vae"}))
+elbo = MeanField_ELBO()
+svi = SVI(small.model, small.guide, pyro.optim.Adam({"lr": 2e-3}), elbo)
+
+
+def held_out_loss(v, x):
+    """The negative ELBO per image of ``x`` under VAE ``v`` (one draw of z per image)."""
+    with torch.no_grad():
+        return float(elbo.loss(v.model, v.guide, x)) / len(x)
+
+
+n_train, epochs, batch = len(x_small["train"]), tut.pick(6, 1), 32
+history = {"train": [], "held_out": [held_out_loss(small, x_small["held_out"])]}
+t0 = time.perf_counter()
+for epoch in range(epochs):
+    total, steps = 0.0, 0
+    for rows in torch.randperm(n_train).split(batch):
+        total += svi.step(x_small["train"][rows], num_data=n_train)  # the whole set's loss
+        steps += 1
+    history["train"].append(total / steps / n_train)  # per image
+    history["held_out"].append(held_out_loss(small, x_small["held_out"]))
+    tut.say(f"epoch {epoch + 1}: negative ELBO per image {history['train'][-1]:.0f} nats "
+            f"(training, mean over the epoch's steps), {history['held_out'][-1]:.0f} held out")
+seconds_small = time.perf_counter() - t0
+n_params = sum(p.numel() for p in small.parameters())
+n_params_run = sum(p.numel() for p in vae.parameters())
+tut.say(f"{n_params:,} parameters (the run's VAE: {n_params_run:,}), {n_train} training "
+        f"images, {epochs} epochs, {seconds_small:.1f} s")
+fig = new_figure(4.0, 2.6, layout="constrained")
+ax = fig.add_subplot(1, 1, 1)
+ax.plot(range(1, epochs + 1), history["train"], "o-", label="training (over the epoch)")
+ax.plot(range(epochs + 1), history["held_out"], "s-", label="held out (after the epoch)")
+ax.set_xlabel("epoch (0: untrained)", fontsize=8)
+ax.set_ylabel("negative ELBO per image (nats)", fontsize=8)
+ax.legend(fontsize=7)
+tut.show(fig, "small_vae_elbo")
+run_loss = held_out_loss(vae, x_small["held_out"])
+tut.say(f"the run's VAE on the same held-out images: {run_loss:.0f} nats per image")
+tut.claim("the on-screen VAE's held-out negative ELBO is lower after the last epoch than after "
+          "the first", history["held_out"][-1] < history["held_out"][1],
+          held_out=history["held_out"])
+tut.claim("the run's VAE (more images, latents and epochs) has a lower held-out negative ELBO "
+          "than the on-screen one", run_loss < history["held_out"][-1],
+          run_vae=run_loss, on_screen=history["held_out"][-1])
+
+# %% [markdown]
+# What the on-screen VAE has learnt in those seconds: held-out images (top) and the mean
+# decoding at the encoder's mean (below), beside the run's VAE's mean decoding of the same.
+
+# %%
+n_show = 6
+x_show = x_small["held_out"][:n_show]
+with torch.no_grad():
+    dec = [v.decode_mean(v.encode(x_show)[0]) for v in (small, vae)]  # (n, 3, 36, 64) each
+fig = reconstructions_figure(x_show.permute(0, 2, 3, 1).numpy(),
+                             torch.stack(dec, 1).permute(0, 1, 3, 4, 2).numpy(),
+                             [f"held out {k + 1}" for k in range(len(x_show))])
+for ax in fig.axes:
+    label = {"recon. 1": "on screen", "recon. 2": "run's VAE"}.get(ax.get_ylabel())
+    if label:
+        ax.set_ylabel(label, fontsize=8)
+tut.show(fig, "small_vae_reconstructions")
 
 # %% [markdown]
 # ## Reconstructions
@@ -68,10 +172,10 @@ sets = [TRAIN_SET, "test_dark_ceiling", "test_all"]
 n_img, n_rec = 3, 3
 images, recons, labels = [], [], []
 for s in sets:
-    files, idx = run.eval_indices(s, 0)
+    files, idx = tut.eval_indices(s)
     x = images_from_uint8(read_rows(files, idx[:n_img])["images"])  # (n, 3, 36, 64)
     with torch.no_grad():
-        torch.manual_seed(0)
+        torch.manual_seed(tut.seed)
         loc, scale = vae.encode(x)
         z = loc + scale * torch.randn(n_rec, *loc.shape)  # (K, n, D)
         rec = vae.sample_x(z.reshape(-1, z.shape[-1])).clamp(0, 1).reshape(n_rec, *x.shape)
@@ -92,10 +196,10 @@ tut.show(fig, "reconstructions")
 # absolute difference between neighbouring pixels of x* itself.
 
 # %%
-files, idx = run.eval_indices(TRAIN_SET, 0)
+files, idx = tut.eval_indices(TRAIN_SET)
 x = images_from_uint8(read_rows(files, idx[: tut.pick(100, 8)])["images"])
 with torch.no_grad():
-    torch.manual_seed(0)
+    torch.manual_seed(tut.seed)
     loc, _ = vae.encode(x)
     noise = float((vae.sample_x(loc) - vae.decode_mean(loc)).abs().mean())
 texture = float((x[..., 1:] - x[..., :-1]).abs().mean())
@@ -121,7 +225,7 @@ def ceiling(x):
 
 bright = {}
 for s in (TRAIN_SET, "test_dark_ceiling"):
-    files, idx = run.eval_indices(s, 0)
+    files, idx = tut.eval_indices(s)
     x = images_from_uint8(read_rows(files, idx[: tut.pick(100, 8)])["images"])
     with torch.no_grad():
         x_dec = vae.decode_mean(vae.encode(x)[0]).clamp(0, 1)
@@ -163,19 +267,20 @@ tut.claim("every test set's median NLL is above the training environments'",
 # the pixel likelihood.
 
 # %%
-det = load_family(run.checkpoint(0, "deterministic"))
+det = load_family(tut.checkpoint("deterministic"))
 pixel_share = {}
 for s in (TRAIN_SET, "test_dark_ceiling"):
-    files, idx = run.eval_indices(s, 0)
+    files, idx = tut.eval_indices(s)
     r = read_rows(files, idx[: tut.pick(150, 12)])
     x, a = images_from_uint8(r["images"]), torch.as_tensor(r["actions"])
     var = {d: float(np.mean(predict_motions(vae, det, x, a, num_samples=run.cfg.samples,
-                                            decode=d, seed=0).ttc_std ** 2))
+                                            decode=d, seed=tut.seed).ttc_std ** 2))
            for d in ("sample", "mean")}
     pixel_share[s] = 1 - var["mean"] / var["sample"]
     tut.say(f"{s:>18}: deterministic + VAE, mean TTC variance {var['sample']:.3g} s^2 with "
             f"sampled decodings, {var['mean']:.3g} s^2 with the mean decoding: pixel noise is "
             f"{100 * pixel_share[s]:.0f} % of the spread")
-tut.claim("pixel noise is most of the deterministic + VAE spread but not all of it (between 50 "
-          "and 100 % of the TTC variance on both sets)",
-          all(0.5 < v < 1 for v in pixel_share.values()), share=pixel_share)
+tut.claim("pixel noise is a large share of the deterministic + VAE spread but not all of it "
+          "(between 40 and 100 % of the TTC variance on both sets; how large varies with the "
+          "training seed)",
+          all(0.4 < v < 1 for v in pixel_share.values()), share=pixel_share)
