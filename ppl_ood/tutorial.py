@@ -12,7 +12,7 @@ with plain ``python`` and render to notebooks (``make notebooks``). Each one sta
   computed by the run, never typed into a markdown cell;
 * :meth:`Tutorial.claim` states a claim of the text with the values it rests on. At the
   ``full`` scale a claim that does not hold stops the chapter (:class:`ClaimFailed`); at the
-  ``tiny`` scale (the test suite: models trained for one epoch on 48 motions) the claims are
+  ``tiny`` scale (the test suite: models trained for one epoch on 96 motions) the claims are
   computed and recorded but not checked, since nothing is learned at that scale;
 * :meth:`Tutorial.show` saves a figure under ``runs/tutorial/figures/<chapter>/`` (and shows it
   inline in a notebook);
@@ -84,13 +84,15 @@ CHAPTERS = (
 SCALES = ("full", "tiny")
 
 #: The experiment's settings at the tiny scale (over the ``tutorial`` preset): every stage runs,
-#: in seconds, and every set still has crashes and non-crashes.
+#: in seconds, and every set still has crashes and non-crashes. With 15 % of motions crashing
+#: within 2 s (the paper's regime), 96 motions per environment leave about 29 held-out training
+#: motions (val_fraction 0.1) and 48 test motions per set: some crashes in each.
 TINY: dict[str, Any] = {
-    "motions": 48,
+    "motions": 96,
     "predictor_epochs": 1,
     "samples": 3,
-    "test_motions": 24,
-    "train_eval_motions": 16,
+    "test_motions": 48,
+    "train_eval_motions": 32,
     "nll_samples": 2,
     "vae": {"epochs": 1},
     "families": {"bootstrap": {"num_members": 2}},

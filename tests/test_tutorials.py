@@ -1,7 +1,7 @@
 """The tutorial (tutorials/): every chapter listed and run at the tiny scale; the claim machinery.
 
 The full scale (`make tutorial`, every claim checked) takes minutes and is not run here; at the
-tiny scale (models of one epoch on 48 motions) the claims are computed and recorded, not checked.
+tiny scale (models of one epoch on 96 motions) the claims are computed and recorded, not checked.
 """
 
 from __future__ import annotations
