@@ -675,6 +675,35 @@ def student_version(nb):
     return out
 
 
+#: The stylesheet the published pages share (nbconvert writes the same CSS into every page).
+PAGES_CSS = "notebook.css"
+
+
+def share_stylesheet(html: str, folder: Path) -> str:
+    """``html`` with the style blocks of its head moved into ``folder/PAGES_CSS``, linked.
+
+    The first page writes the stylesheet; a page whose styles differ from it keeps its own
+    inline, so nothing of a page's look is lost.
+    """
+    import re
+
+    head, sep, body = html.partition("</head>")
+    blocks = re.findall(r"<style[^>]*>.*?</style>", head, flags=re.DOTALL)
+    if not sep or not blocks:
+        return html
+    css = "\n".join(re.sub(r"^<style[^>]*>|</style>$", "", b) for b in blocks)
+    path = Path(folder) / PAGES_CSS
+    if not path.is_file():
+        from ppl_ood.atomic import write_text_atomic
+
+        write_text_atomic(path, css)
+    elif path.read_text() != css:
+        return html
+    for b in blocks:
+        head = head.replace(b, "", 1)
+    return head + f'<link rel="stylesheet" href="{PAGES_CSS}">\n' + sep + body
+
+
 def notebooks(
     out: str | Path | None = None,
     folder: str | Path | None = None,
@@ -711,6 +740,7 @@ def notebooks(
     from ppl_ood.atomic import write_text_atomic
 
     if publish is not None:
+        (Path(publish) / PAGES_CSS).unlink(missing_ok=True)  # rewritten by the first page
         try:
             from nbconvert import HTMLExporter
         except ImportError:
@@ -737,7 +767,7 @@ def notebooks(
                 continue
             if execute:
                 html, _ = HTMLExporter().from_notebook_node(nb)
-                write_text_atomic(publish / f"{path.stem}.html", html)
+                write_text_atomic(publish / f"{path.stem}.html", share_stylesheet(html, publish))
                 written.append(publish / f"{path.stem}.html")
             if any(SOLUTION_TAG in c.get("metadata", {}).get("tags", []) for c in nb.cells):
                 student = publish / f"{path.stem}_student.ipynb"

@@ -27,6 +27,7 @@ from ppl_ood.tutorial import (
     default_root,
     seeds_markdown,
     seeds_record,
+    share_stylesheet,
     student_version,
 )
 
@@ -172,6 +173,17 @@ def test_the_student_version_drops_every_solution_and_every_output():
     assert nb["cells"][2]["source"] == "answer = 42"  # the published notebook is untouched
     chapter10 = (FOLDER / "10_exercises.py").read_text()
     assert chapter10.count('tags=["solution"]') >= 4  # its solutions are tagged
+
+
+def test_published_pages_share_one_stylesheet_and_keep_a_different_one(tmp_path):
+    page = "<html><head><style>a{x}</style><style>b{y}</style></head><body>p</body></html>"
+    out = share_stylesheet(page, tmp_path)
+    assert "<style" not in out and '<link rel="stylesheet" href="notebook.css">' in out
+    assert "a{x}" in (tmp_path / "notebook.css").read_text()
+    assert out.endswith("<body>p</body></html>")
+    assert share_stylesheet(page, tmp_path) == out  # the same styles: linked again
+    other = page.replace("b{y}", "b{z}")
+    assert share_stylesheet(other, tmp_path) == other  # other styles stay inline
 
 
 def _rows(n=200, seed=0):
