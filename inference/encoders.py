@@ -12,6 +12,9 @@ after that (decode, predictor, time to collision). The built-ins:
 * ``smc``: tempered sequential Monte Carlo on the same target from the Laplace approximation
   at the mode found from the encoder mean (:mod:`ppl_ood.inference.smc`); it also estimates
   :math:`\log p(x^*)`;
+* ``ensemble``: the amortized posterior of an ensemble of K VAEs (the run's VAE and those of
+  its other seeds): a member per particle, then that member's :math:`q_\phi(z \mid x^*)` and
+  decoder, so the analogues spread where the VAEs disagree (not in the paper);
 * ``none``: no VAE; the predictor reads x* itself (the paper's "without VAE" rows).
 
 A new one subclasses :class:`EncoderPosterior` and implements :meth:`~EncoderPosterior.draw`
@@ -39,12 +42,16 @@ class EncoderDraws:
         use_guide: Draw z from the VAE guide :math:`q_\phi(z \mid x^*)` inside the predictive.
         diagnostics: Per-image arrays (B,) worth storing (``r_hat``, ``ess``, ``divergences``).
         record: The method's own record (e.g. an :class:`~ppl_ood.inference.mcmc.MCMCResult`).
+        vae: The generative model that encodes (with ``use_guide``) and decodes these draws
+            in place of the VAE given to :meth:`EncoderPosterior.draw` (an ensemble of VAEs,
+            :class:`~ppl_ood.models.vae.VAEEnsemble`), or ``None``: that VAE.
     """
 
     z: Tensor | None = None
     use_guide: bool = False
     diagnostics: dict[str, Tensor] = field(default_factory=dict)
     record: Any = None
+    vae: Any = None
 
 
 class EncoderPosterior:
@@ -60,6 +67,10 @@ class EncoderPosterior:
         cache_option: The option naming a folder where it keeps its draws for reuse
             (``cache_dir`` for ``smc``), or None. An experiment points it into the seed's folder,
             so that the families evaluated on the same images share one run of the sampler.
+        members_option: The option naming the checkpoint folders of further VAEs it reads
+            (``members`` for ``ensemble``), or None. An experiment fills it, unless its table
+            names them, with the VAEs of the run's other seeds; prediction requests hold the
+            checkpoints' SHA-256, so a retrained member makes its rows stale.
     """
 
     name: ClassVar[str] = ""
@@ -67,6 +78,7 @@ class EncoderPosterior:
     stochastic: ClassVar[bool] = True
     record_option: ClassVar[str | None] = None
     cache_option: ClassVar[str | None] = None
+    members_option: ClassVar[str | None] = None
 
     def __init__(self, **options: Any) -> None:
         if options:
@@ -148,6 +160,51 @@ class MCMCEncoder(EncoderPosterior):
             diagnostics={"r_hat": res.r_hat, "ess": res.ess, "divergences": res.divergences},
             record=res,
         )
+
+
+@register_encoder("ensemble")
+class EnsembleEncoder(EncoderPosterior):
+    r"""The amortized posterior of an ensemble of K VAEs: member, then its :math:`q_\phi`.
+
+    The given VAE is member 0; ``members`` names the checkpoint folders of the others (an
+    experiment fills it with the VAEs of the run's other seeds). Together they form one
+    :class:`~ppl_ood.models.vae.VAEEnsemble`: in the joint model each particle draws a member
+    m uniformly (the site ``member``), then z from member m's encoder and x from its decoder.
+    The particles are given to the members in turn (stratified: S/K each), so the analogues of
+    an image spread across members wherever the VAEs disagree about it. Members are equally
+    weighted, as in a deep ensemble; weighting them by their evidence :math:`p_m(x^*)` would
+    put the weight on the member most confident about the image, the opposite of the aim.
+    With no members it is the amortized encoder of the one VAE.
+
+    Options:
+        members: Checkpoint folders of the other VAEs (a list of paths).
+    """
+
+    members_option = "members"
+
+    def __init__(self, members: list | tuple = (), **options: Any) -> None:
+        super().__init__(**options)  # refuses any other option
+        if isinstance(members, (str, bytes)) or not isinstance(members, (list, tuple)):
+            raise ValueError(
+                f"encoder 'ensemble': members must be a list of VAE checkpoint folders, got "
+                f"{type(members).__name__} {members!r}; write members = [\"DIR\", ...]"
+            )
+        self._members = [str(p) for p in members]
+        self._loaded: list[Any] | None = None
+
+    def options(self) -> dict[str, Any]:
+        """The options (the members' folders)."""
+        return {"members": list(self._members)}
+
+    def draw(self, vae, images, num_samples, seed):
+        """The ensemble's guide draws z inside the predictive (members loaded once)."""
+        from ppl_ood.models.io import load_vae
+        from ppl_ood.models.vae import VAEEnsemble
+
+        if self._loaded is None:
+            self._loaded = [load_vae(p) for p in self._members]
+        members = [vae, *(m.to(images.device) for m in self._loaded)]
+        return EncoderDraws(use_guide=True, vae=VAEEnsemble(members))
 
 
 def _sampler_options(name: str, fn: Any, options: dict, extra: tuple[str, ...] = ()) -> dict:
@@ -327,6 +384,7 @@ __all__ = [
     "BadCacheWarning",
     "EncoderDraws",
     "EncoderPosterior",
+    "EnsembleEncoder",
     "MCMCEncoder",
     "NoEncoder",
     "SMCEncoder",

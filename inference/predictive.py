@@ -55,7 +55,7 @@ from ppl_ood.evaluation.ttc import TTCMethod, time_to_collision
 from ppl_ood.inference.encoders import EncoderPosterior, get_encoder
 from ppl_ood.inference.precision import autocast, resolve_precision
 from ppl_ood.models.families.base import WEIGHT_SITE
-from ppl_ood.models.joint import DecodeMode, encoder_guide, joint_model
+from ppl_ood.models.joint import MEMBER_SITE, DecodeMode, encoder_guide, joint_model
 from ppl_ood.models.validate import validate_batch, validate_images, validate_num_samples
 
 
@@ -155,12 +155,14 @@ class AnaloguePart:
         z: (S, b, D) latents, or ``None`` without a VAE.
         x: (S, b, 3, 36, 64) the decoded analogues the predictor reads, or ``None``.
         likelihood: :math:`p_\theta(x \mid z)` with batch shape (S, b) (the decoder's one pass).
+        member: (S,) each particle's member of an ensemble of VAEs, or ``None``.
     """
 
     sl: slice
     z: Tensor | None = None
     x: Tensor | None = None
     likelihood: Any = None
+    member: Tensor | None = None
 
 
 @dataclass
@@ -225,12 +227,16 @@ class _Decoded:
     z the decoder already ran on, this returns that distribution instead of decoding again.
     """
 
-    def __init__(self, latent_dim: int, part: AnaloguePart) -> None:
+    def __init__(self, latent_dim: int, part: AnaloguePart, num_members: int | None) -> None:
         self.latent_dim, self._part = latent_dim, part
+        if num_members is not None:  # an ensemble: the model gains its site ``member``
+            self.num_members = num_members
 
-    def likelihood(self, z: Tensor):
+    def likelihood(self, z: Tensor, member: Tensor | None = None):
         if z is not self._part.z and not torch.equal(z, self._part.z):
             raise ValueError("z: not the latents these analogues were decoded from")
+        if member is not None and not torch.equal(member, self._part.member):
+            raise ValueError("member: not the members these analogues were decoded by")
         return self._part.likelihood
 
 
@@ -290,10 +296,17 @@ def draw_analogues(
             f"encoder {enc.name!r}: draw() returned z of shape {tuple(drawn.z.shape)}; expected "
             f"(S={num_samples}, B={b}, D)"
         )
-    if log_weights and (vae is None or not drawn.use_guide):
+    if log_weights and (vae is None or not drawn.use_guide or drawn.vae is not None):
         raise ValueError(
-            f"log_weights: the importance weights need the amortized encoder's q(z | x*); "
-            f"encoder {enc.name!r} draws its own z"
+            f"log_weights: the importance weights need the amortized encoder's q(z | x*) of "
+            f"the one VAE; encoder {enc.name!r} draws its own z or uses other VAEs"
+        )
+    gen = vae if drawn.vae is None else drawn.vae  # the model that encodes and decodes
+    members = getattr(gen, "num_members", None)
+    if members is not None and not drawn.use_guide:
+        raise ValueError(
+            f"encoder {enc.name!r}: an ensemble of VAEs draws z through its guide (use_guide); "
+            "its draw() returned z of its own"
         )
     config = {
         "encoder": enc.name,
@@ -303,6 +316,8 @@ def draw_analogues(
         "seed": seed,
         "precision": resolve_precision(precision, device_type=images.device.type).value,
     }
+    if members is not None:
+        config["members"] = members
     out = Analogues([], b, num_samples, config, drawn.diagnostics, drawn.record)
     if vae is None:
         out.parts.append(AnaloguePart(slice(0, b)))
@@ -314,12 +329,16 @@ def draw_analogues(
             sl = slice(start, start + step)
             xb = images[sl]
             with autocast(precision, images.device.type):
+                member = None
                 if drawn.use_guide:  # the guide's z site, q(z | x*)
-                    tr = poutine.trace(encoder_guide).get_trace(vae, xb, num_samples)
+                    tr = poutine.trace(encoder_guide).get_trace(gen, xb, num_samples)
                     z = tr.nodes["z"]["value"]  # (S, b, D)
+                    if members is not None:  # (S, 1) -> (S,): each particle's member
+                        member = tr.nodes[MEMBER_SITE]["value"].reshape(-1)
                 else:
                     z = drawn.z[:, sl]
-                px = vae.likelihood(z)  # one decoder pass; batch (S, b)
+                # one decoder pass; batch (S, b)
+                px = gen.likelihood(z) if member is None else gen.likelihood(z, member)
                 if decode is DecodeMode.SAMPLE:
                     x = px.sample().clamp(0.0, 1.0)  # (S, b, 3, 36, 64)
                 else:
@@ -328,7 +347,7 @@ def draw_analogues(
                 prior = dist.Normal(torch.zeros_like(z), 1.0).to_event(1)
                 lq = tr.nodes["z"]["fn"].log_prob(z)  # (S, b)
                 weights.append((px.log_prob(xb) + prior.log_prob(z) - lq).float())
-            out.parts.append(AnaloguePart(sl, z, x, px))
+            out.parts.append(AnaloguePart(sl, z, x, px, member))
     if log_weights:
         out.log_weights = torch.cat(weights, dim=1)  # (S, B)
     return out
@@ -422,7 +441,9 @@ def posterior_predictive(
             model_vae = None
             if part.z is not None:  # the model's z and x are the analogues' (no decoder pass)
                 post |= {"z": part.z[None], "x": part.x[None]}  # (1, S, b, ...)
-                model_vae = _Decoded(part.z.shape[-1], part)
+                if part.member is not None:
+                    post[MEMBER_SITE] = part.member.reshape(1, -1, 1)  # (1, S, 1)
+                model_vae = _Decoded(part.z.shape[-1], part, analogues.config.get("members"))
             sl = part.sl
             args = (model_vae, fam, images[sl], actions[sl], num_samples, None, decode)
             pred = SinglePassPredictive(

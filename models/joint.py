@@ -14,6 +14,7 @@ Sites (:data:`SITES`):
 =============  ===========================  ============================================
 site           shape                        meaning
 =============  ===========================  ============================================
+``member``     (S, 1)                       which VAE of an ensemble (only then), uniform
 ``z``          (S, B, D)                    latent of the VAE, prior N(0, I)
 ``x_star``     (B, 3, 36, 64), observed     the test image x* (may be OOD)
 ``x``          (S, B, 3, 36, 64)            a draw from the decoder: the in-distribution
@@ -55,8 +56,10 @@ from torch import Tensor
 from ppl_ood.models.families.base import OBS_SITE, WEIGHT_SITE
 
 SAMPLES_PLATE, IMAGES_PLATE = "samples", "images"
-SITES = ("z", "x_star", "x", WEIGHT_SITE, "probs", OBS_SITE)
-"""Site names of :func:`joint_model` (``z``, ``x_star`` and ``x`` only when a VAE is given)."""
+MEMBER_SITE = "member"
+SITES = (MEMBER_SITE, "z", "x_star", "x", WEIGHT_SITE, "probs", OBS_SITE)
+"""Site names of :func:`joint_model` (``z``, ``x_star`` and ``x`` only when a VAE is given;
+``member`` only for an ensemble of VAEs, :class:`~ppl_ood.models.vae.VAEEnsemble`)."""
 
 
 class DecodeMode(str, Enum):
@@ -150,13 +153,20 @@ def joint_model(
     b = images.shape[0]
     with pyro.plate(SAMPLES_PLATE, num_samples, dim=-2):
         w = pyro.sample(WEIGHT_SITE, fam.weight_prior())  # (S, 1, P)
+        k = getattr(vae, "num_members", None)
+        if k is not None:  # an ensemble of VAEs: each particle's member is a latent
+            uniform = images.new_zeros(k)
+            member = pyro.sample(MEMBER_SITE, dist.Categorical(logits=uniform))  # (S, 1)
         with pyro.plate(IMAGES_PLATE, b, dim=-1):
             if vae is None:
                 x = images  # (B, 3, 36, 64): the predictor reads x* itself
             else:
                 zero = images.new_zeros(b, vae.latent_dim)
                 z = pyro.sample("z", dist.Normal(zero, 1.0).to_event(1))  # (S, B, D)
-                px = vae.likelihood(z)  # batch (S, B), event (3, 36, 64)
+                if k is None:
+                    px = vae.likelihood(z)  # batch (S, B), event (3, 36, 64)
+                else:  # member m's decoder: p_{theta_m}(x | z)
+                    px = vae.likelihood(z, member.reshape(-1))
                 pyro.sample("x_star", px, obs=images)
                 if decode is DecodeMode.SAMPLE:
                     x = pyro.sample("x", px).clamp(0.0, 1.0)  # (S, B, 3, 36, 64)
@@ -197,7 +207,7 @@ def amortized_guide(
     with pyro.plate(SAMPLES_PLATE, num_samples, dim=-2):
         pyro.sample(WEIGHT_SITE, dist.Delta(weight_draws.unsqueeze(1), event_dim=1))
         if vae is not None:
-            _latent_site(vae, images)
+            _latent_site(vae, images, num_samples)
 
 
 def encoder_guide(vae: Any, images: Tensor, num_samples: int = 1) -> None:
@@ -207,11 +217,23 @@ def encoder_guide(vae: Any, images: Tensor, num_samples: int = 1) -> None:
     z of a batch once for every family (its site ``z`` and the plates are the guide's).
     """
     with pyro.plate(SAMPLES_PLATE, num_samples, dim=-2):
-        _latent_site(vae, images)
+        _latent_site(vae, images, num_samples)
 
 
-def _latent_site(vae: Any, images: Tensor) -> None:
-    """The site ``z`` of the guides, inside the samples plate."""
+def _latent_site(vae: Any, images: Tensor, num_samples: int) -> None:
+    r"""The site ``z`` of the guides, inside the samples plate.
+
+    For an ensemble of VAEs also the site ``member``: particle s's member is fixed in turn
+    (``vae.assign``, stratified draws of the model's uniform prior over members), and its z
+    comes from that member's encoder :math:`q_{\phi_m}(z \mid x^*)`.
+    """
+    member = None
+    if getattr(vae, "num_members", None) is not None:
+        assigned = vae.assign(num_samples, images.device).unsqueeze(-1)  # (S, 1)
+        member = pyro.sample(MEMBER_SITE, dist.Delta(assigned))
     with pyro.plate(IMAGES_PLATE, images.shape[0], dim=-1):
-        loc, scale = vae.encode(images)  # (B, D) each
+        if member is None:
+            loc, scale = vae.encode(images)  # (B, D) each
+        else:
+            loc, scale = vae.encode(images, member.reshape(-1))  # (S, B, D) each
         pyro.sample("z", dist.Normal(loc, scale).to_event(1))  # (S, B, D)

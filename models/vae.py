@@ -59,6 +59,7 @@ __all__ = [
     "MIN_LOG_SCALE",
     "VAE",
     "DiscretizedLogistic",
+    "VAEEnsemble",
     "PixelLikelihood",
     "PixelScale",
     "importance_log_weights",
@@ -344,3 +345,97 @@ def importance_nll(encode, likelihood, x: Tensor, num_samples: int, chunk: int =
             lw = torch.cat(parts, dim=0)  # (K, b)
             out.append(math.log(num_samples) - torch.logsumexp(lw, dim=0))
     return torch.cat(out) if out else x.new_zeros(0)
+
+
+class VAEEnsemble(nn.Module):
+    r"""K trained VAEs as one generative model whose member is a latent of each particle.
+
+    The generative graph gains a site ``member`` :math:`m \sim \mathrm{Uniform}\{0..K-1\}`
+    per Monte Carlo particle (:func:`~ppl_ood.models.joint.joint_model`); given it,
+    :math:`z \sim \mathcal N(0, I)` and :math:`x^*, x \sim p_{\theta_m}(\cdot \mid z)`. Where
+    the members were trained from different seeds, a familiar image decodes alike in every
+    member and an unfamiliar one need not: the spread of the analogues across members is the
+    generative model's own epistemic uncertainty (a deep ensemble of VAEs; not in the paper).
+
+    The members must share the latent size and the pixel likelihood (their scales may differ);
+    each keeps its own encoder :math:`q_{\phi_m}(z \mid x^*)` and decoder. The particles are
+    assigned to members in turn (:meth:`assign`: particle s to member s mod K), stratified draws
+    of the uniform prior over members, so that each member holds S/K of the S particles.
+
+    Args:
+        members: The trained VAEs (at least one).
+
+    Raises:
+        ValueError: For no members, or members of other latent sizes or pixel likelihoods.
+    """
+
+    def __init__(self, members: list[VAE]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("members: an ensemble of VAEs needs at least one VAE")
+        first = members[0]
+        for k, m in enumerate(members):
+            if m.latent_dim != first.latent_dim or m.likelihood_name != first.likelihood_name:
+                raise ValueError(
+                    f"members: member {k} has {m.latent_dim} latents and the "
+                    f"{m.likelihood_name!r} likelihood, member 0 {first.latent_dim} and "
+                    f"{first.likelihood_name!r}; an ensemble's VAEs share both (train them "
+                    "with one [vae] table and other seeds)"
+                )
+        self.members = nn.ModuleList(members)
+        self.latent_dim = first.latent_dim
+        self.pixel_likelihood = first.pixel_likelihood
+        self.likelihood_name = first.likelihood_name
+
+    @property
+    def num_members(self) -> int:
+        """K."""
+        return len(self.members)
+
+    def assign(self, num_samples: int, device: torch.device | None = None) -> Tensor:
+        """(S,) member of each particle: particle s to member s mod K (stratified)."""
+        return torch.arange(num_samples, device=device) % self.num_members
+
+    def encode(self, x: Tensor, member: Tensor) -> tuple[Tensor, Tensor]:
+        r"""Each particle's member's :math:`q_{\phi_m}(z \mid x^*)`: ``(loc, scale)``, (S, B, D).
+
+        Args:
+            x: ``(B, 3, 36, 64)`` in ``[0, 1]``.
+            member: (S,) the member of each particle (:meth:`assign`).
+        """
+        locs, scales = zip(*(m.encode(x) for m in self.members))  # K x (B, D)
+        idx = member.to(x.device).long()
+        return torch.stack(locs)[idx], torch.stack(scales)[idx]  # (S, B, D) each
+
+    def likelihood(self, z: Tensor, member: Tensor) -> dist.TorchDistribution:
+        r""":math:`p_{\theta_m}(x \mid z)` per particle: batch ``(S, ...)``, event (3, 36, 64).
+
+        Each member's decoder runs once, on the latents of its own particles.
+
+        Args:
+            z: ``(S, ..., latent_dim)``.
+            member: (S,) the member of each particle.
+        """
+        idx = member.to(z.device).long().reshape(-1)
+        if idx.shape[0] != z.shape[0]:
+            raise ValueError(
+                f"member: {idx.shape[0]} members for {z.shape[0]} particles of z; give one per "
+                "particle (VAEEnsemble.assign)"
+            )
+        raw = scale = None
+        for k, m in enumerate(self.members):
+            rows = torch.nonzero(idx == k).squeeze(-1)
+            if rows.numel() == 0:
+                continue
+            r, s = m._params(z[rows])
+            if raw is None:
+                raw = r.new_empty((z.shape[0], *r.shape[1:]))
+                scale = None if s is None else r.new_empty(raw.shape)
+            raw[rows] = r
+            if scale is not None:
+                scale[rows] = s
+        return self.pixel_likelihood.build(raw, scale).to_event(3)
+
+    def decode_mean(self, z: Tensor, member: Tensor) -> Tensor:
+        r"""Mean image of each particle's :math:`p_{\theta_m}(x \mid z)`, in ``[0, 1]``."""
+        return self.likelihood(z, member).mean.clamp(0.0, 1.0)

@@ -65,7 +65,7 @@ def reproduce(
 
     if cfg.backend == "local":  # a device that is not here fails before any work
         resolve_device(cfg.device, "device")
-    run = Run(cfg, Path(out), workers=workers, progress=progress)
+    run = Run(cfg, Path(out), workers=workers, progress=progress, seeds=seeds)
     before = engine()
     with output_lock(run.root, "--out", "ppl-ood reproduce"):  # one writer per run folder
         set_engine(cfg.backend, cfg.ray_address or None)
@@ -80,6 +80,9 @@ def reproduce(
                 return write_report(run)
             run.write_config()
             run.data()
+            if run.joins_seeds():  # an ensemble of the seeds' VAEs: every VAE before predicting
+                for seed in range(seeds):
+                    run.train(seed)
             for seed in range(seeds):
                 run.train(seed)
                 run.predict(seed)

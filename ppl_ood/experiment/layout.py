@@ -76,7 +76,8 @@ class Row:
 
     @property
     def label(self) -> str:
-        """The table label: ``BBB + VAE``, ``Deterministic (recon-trained) + VAE (MCMC)``."""
+        """The table label: ``BBB + VAE``, ``Deterministic (recon-trained) + VAE (MCMC)``,
+        ``BBB + VAE ensemble``."""
         name = DISPLAY.get(self.family, self.family)
         if self.recon:
             name += " (recon-trained)"
@@ -84,6 +85,8 @@ class Row:
             return name
         if self.encoder == "amortized":
             return name + " + VAE"
+        if self.encoder == "ensemble":
+            return name + " + VAE ensemble"
         return f"{name} + VAE ({self.encoder.upper()})"
 
     def rule(self, family_options: dict | None = None) -> str:

@@ -28,14 +28,23 @@ class Run(RunLayout):
         root: The run folder.
         workers: Worker processes.
         progress: Show tqdm bars.
+        seeds: The number of training seeds of the run (0..seeds-1), or ``None``: those
+            finished so far. An encoder that joins other VAEs (``ensemble``) reads the VAEs of
+            the run's other seeds.
     """
 
     def __init__(
-        self, cfg: ExperimentConfig, root: Path, workers: int = 2, progress: bool = True
+        self,
+        cfg: ExperimentConfig,
+        root: Path,
+        workers: int = 2,
+        progress: bool = True,
+        seeds: int | None = None,
     ) -> None:
         super().__init__(root, cfg.scenario, cfg.train_envs)
         self.cfg = cfg
         self.workers, self.progress = workers, progress
+        self.num_seeds = seeds
 
     def write_config(self) -> None:
         """Write ``config.json``; refuse a folder that holds a run of other settings."""
@@ -255,10 +264,37 @@ class Run(RunLayout):
         from ppl_ood.registry import ENCODERS
 
         options = self.cfg.encoder_kwargs(encoder)
-        key = ENCODERS.get(encoder, "encoders").cache_option
+        cls = ENCODERS.get(encoder, "encoders")
+        key = cls.cache_option
         if key is not None and key not in options:
             options[key] = str(self.root / f"seed_{seed}" / "encoder_cache" / encoder)
+        key = cls.members_option
+        if key is not None and key not in options:
+            others = [s for s in self.member_seeds() if s != seed]
+            if not others:
+                raise ValueError(
+                    f"encoders: {encoder!r} joins the VAEs of the run's other seeds, and this "
+                    f"run has one seed; pass --seeds 2 or more, or name the VAEs in its table "
+                    f"([encoders.{encoder}] {key} = [\"DIR\", ...])"
+                )
+            options[key] = [str(self.checkpoint(s, "vae")) for s in others]
         return options
+
+    def member_seeds(self) -> list[int]:
+        """The seeds whose VAEs an ensemble of this run joins: 0..seeds-1 (or those finished)."""
+        if self.num_seeds is not None:
+            return list(range(self.num_seeds))
+        return self.all_seeds() if self.config_file.is_file() else []
+
+    def joins_seeds(self) -> bool:
+        """Whether an evaluated encoder reads the VAEs of other seeds (all train first)."""
+        from ppl_ood.registry import ENCODERS
+
+        for e in self.cfg.encoders:
+            key = ENCODERS.get(e, "encoders").members_option
+            if key is not None and key not in self.cfg.encoder_kwargs(e):
+                return True
+        return False
 
     def _predict_spec(self, seed: int, row: Row, base: dict, idx: list[int], eval_set: str):
         c = self.cfg

@@ -163,9 +163,25 @@ def _request(spec: dict) -> dict:
             req[k + "_sha256"] = [sha256_file(f) for f in v]
         elif k in _CHECKPOINT_KEYS:
             req[k + "_sha256"] = None if v is None else checkpoint_sha256(v)
+        elif k == "encoder_options" and v:
+            req[k] = _members_hashed(spec, v)
         else:
             req[k] = v
     return json.loads(json.dumps(req, sort_keys=True))
+
+
+def _members_hashed(spec: dict, options: dict) -> dict:
+    """``options`` with the encoder's member checkpoints (``members_option``) as SHA-256s."""
+    from ppl_ood.registry import ENCODERS, load_plugins
+
+    encoder = spec.get("encoder")
+    if encoder is None:
+        return options
+    load_plugins(spec.get("plugins", []), "plugins")  # a plugin's encoder may be asked first
+    key = ENCODERS.get(encoder, "encoder").members_option
+    if key is None or key not in options:
+        return options
+    return {**options, key: [checkpoint_sha256(p) for p in options[key]]}
 
 
 def _done(spec: dict) -> bool:
