@@ -12,12 +12,14 @@ Figures are copied under the page's folder (``generative/<experiment>/``).
 Usage::
 
     python scripts/generative_page.py runs/swap/textures runs/swap/building \
-        --variants runs/variants/textures --out docs/generative.md
+        --variants runs/variants/textures \
+        --ensemble docs/generative/records/textures_ensemble.json --out docs/generative.md
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -71,6 +73,53 @@ reach with beta >= 0 and, in brackets, over the whole curve, and the + VAE row's
 """
 
 
+ENSEMBLE_INTRO = """\
+## 3. A generative model with its own uncertainty: an ensemble of VAEs
+
+The predictor's epistemic uncertainty comes from an ensemble or a weight posterior; one VAE has
+none, so an image it has never seen still decodes to one confident analogue. The encoder
+`ensemble` (`ppl_ood/inference/encoders.py`, `VAEEnsemble` in `models/vae.py`) joins the VAEs
+of a run's seeds: in the joint Pyro model each Monte Carlo particle draws a member m uniformly
+(the site `member`), then z from member m's encoder and x from its decoder; the particles are
+given to the members in turn (S/K each). Members are weighted equally, as in a deep ensemble.
+This is not in the paper. A run gains the rows with `--encoders ...,ensemble` on its own folder
+(only the new predictions run); `scripts/vae_ensemble.py` writes the record. Each seed's
+ensemble row reads that seed's predictors and the same K VAEs (the seed's own first), so the
+interval over seeds covers the predictors, not the members. Per set and family: crashes averted
+(%, mean over the autonomy levels 50-90 %) without the VAE, with the seed's VAE and with the
+ensemble; the ensemble minus the one VAE at the levels both reach with beta >= 0 and over the
+whole curve; the AUROC of "crash within 2 s"; the TTC-std ratio (set / training environments).
+The members' disagreement says whether familiar images decode alike in every member and
+unfamiliar ones do not.
+"""
+
+
+def _ensemble_section(record_file: Path, out: Path) -> list[str]:
+    """The part of section 3 of one record: command, tables, figure."""
+    from ppl_ood.atomic import read_sealed_json
+    from ppl_ood.experiment.vae_ensemble import ensemble_markdown
+
+    record, problem = read_sealed_json(record_file)
+    if record is None:
+        raise ValueError(f"ensemble: {record_file} {problem}; rerun scripts/vae_ensemble.py")
+    m = record["machine"]
+    parts = [
+        f"### {record['experiment']} ({record['preset']}, seeds {record['seeds']})\n",
+        f"`python scripts/vae_ensemble.py --run {record['run']} --out {record_file}` at "
+        f"commit {record.get('commit', 'unknown')[:7]} on {m['cpu']} ({m['cpus']} CPUs; torch "
+        f"{m['torch']}); the run's other rows were made on "
+        f"{(record.get('run_machine') or {}).get('cpu', 'an unrecorded CPU')}.\n",
+        "\n".join(ensemble_markdown(record)),
+    ]
+    if record.get("figure"):
+        fig = (record_file.parent / record["figure"]).resolve()
+        rel = Path(os.path.relpath(fig, out.parent.resolve())).as_posix()
+        parts.append(f"Each member's reconstruction of the same images, one draw each "
+                     f"({record['experiment']}):\n")
+        parts.append(f"![{record['experiment']} ensemble members' reconstructions]({rel})\n")
+    return parts
+
+
 def _variants_section(folder: Path, out: Path) -> list[str]:
     """The part of section 2 of one variant study: command, tables, figures."""
     study = var.read_study(folder)
@@ -117,11 +166,13 @@ def _verdict(study: dict) -> list[str]:
 
 def build_page(
     folders: list[Path], out: Path, notes: Path | None = None, variants: list[Path] = (),
+    ensembles: list[Path] = (),
 ) -> str:  # fmt: skip
     """Write the page to ``out`` (figures under ``out``'s folder ``generative/``); return it.
 
-    ``folders``: swap studies (section 1); ``variants``: variant studies (section 2); a section
-    without studies is left out. ``notes``: an optional Markdown file (how the runs were made,
+    ``folders``: swap studies (section 1); ``variants``: variant studies (section 2);
+    ``ensembles``: records of ``scripts/vae_ensemble.py`` (section 3); a section without studies
+    is left out. ``notes``: an optional Markdown file (how the runs were made,
     what the numbers show) put after the tables.
     """
     parts = [INTRO] + ([SWAP_INTRO] if folders else [])
@@ -153,6 +204,10 @@ def build_page(
         parts.append(VARIANTS_INTRO)
     for folder in variants:
         parts += _variants_section(Path(folder), out)
+    if ensembles:
+        parts.append(ENSEMBLE_INTRO)
+    for record in ensembles:
+        parts += _ensemble_section(Path(record), out)
     if notes is not None:
         parts.append(notes.read_text())
     page = "\n".join(parts)
@@ -168,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("docs/generative.md"), help="the page")
     ap.add_argument("--variants", type=Path, action="append", default=[],
                     help="a variant study folder (variants.json; repeatable): section 2")
+    ap.add_argument("--ensemble", type=Path, action="append", default=[],
+                    help="a record of scripts/vae_ensemble.py (repeatable): section 3")
     ap.add_argument("--notes", type=Path, default=None, help="Markdown to include (optional)")
     ap.add_argument("--tiny", action="store_true",
                     help="tiny studies first (scripts/swap_models.py --tiny, then "
@@ -191,11 +248,12 @@ def main(argv: list[str] | None = None) -> int:
             check=True, capture_output=True,
         )  # fmt: skip
         args.variants.append(variants)
-    if not args.folders and not args.variants:
+    if not args.folders and not args.variants and not args.ensemble:
         ap.error("pass swap study folders (scripts/swap_models.py), --variants STUDY "
-                 "(scripts/vae_variants.py), or --tiny")
+                 "(scripts/vae_variants.py), --ensemble RECORD (scripts/vae_ensemble.py), "
+                 "or --tiny")
     try:
-        build_page(args.folders, args.out, args.notes, args.variants)
+        build_page(args.folders, args.out, args.notes, args.variants, args.ensemble)
     except ValueError as err:
         print(f"generative_page.py: error: {err}", file=sys.stderr)
         return 2

@@ -22,6 +22,7 @@ TINY_ARGS: dict[str, list[str]] = {
     "results_page.py": ["--tiny"],
     "swap_models.py": ["--tiny", "--workers", "1", "--no-progress"],
     "vae_variants.py": ["--tiny", "--workers", "1", "--no-progress"],
+    "vae_ensemble.py": ["--tiny", "--no-progress"],
     "generative_page.py": ["--tiny"],
 }
 
@@ -36,10 +37,11 @@ def test_every_script_is_listed():
 
 #: Scripts whose tiny run is slow and whose code another CI test already runs (bench_models'
 #: parts are the families' and encoders' own tests; compare_vae is tests/test_compare_vae.py;
-#: the swap study and its page are tests/test_swap.py): kept out of CI to hold the suite
+#: the swap study and its page are tests/test_swap.py, the ensemble's record and page
+#: tests/test_vae_ensemble.py): kept out of CI to hold the suite
 #: within 6 minutes on 2 cores (`pytest -m slow` runs them).
 SLOW_SCRIPTS = {"bench_models.py", "compare_vae.py", "swap_models.py", "generative_page.py",
-                "vae_variants.py"}
+                "vae_variants.py", "vae_ensemble.py"}
 
 
 @pytest.mark.parametrize(

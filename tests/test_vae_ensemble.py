@@ -116,14 +116,25 @@ def test_contract_with_a_member_checkpoint(tmp_path):
     assert out["needs_vae"] and out["stochastic"]
 
 
-def test_a_run_joins_the_vaes_of_its_other_seeds(tmp_path):
+@pytest.fixture(scope="module")
+def two_seeds(tmp_path_factory):
+    """A tiny run of two seeds with the ensemble rows."""
     over = {**TINY_RUN, "encoders": ["none", "amortized", "ensemble"], "drive_envs": [],
-            "families": ["deterministic"], "recon_families": []}  # fmt: skip
+            "families": ["deterministic", "bbb"], "recon_families": []}  # fmt: skip
     cfg = load_experiment(TINY_EXPERIMENT, "quick", over)
+    out = tmp_path_factory.mktemp("ensemble") / "run"
+    reproduce(cfg, out, seeds=2, workers=1, progress=False)
+    return cfg, out
+
+
+def test_a_run_of_one_seed_has_no_members(tmp_path, two_seeds):
+    cfg, _ = two_seeds
     with pytest.raises(ValueError, match="pass --seeds 2 or more"):
         Run(cfg, tmp_path / "one", seeds=1).encoder_options(0, "ensemble")
-    out = tmp_path / "run"
-    reproduce(cfg, out, seeds=2, workers=1, progress=False)
+
+
+def test_a_run_joins_the_vaes_of_its_other_seeds(two_seeds):
+    cfg, out = two_seeds
     run = Run(cfg, out, seeds=2)
     assert run.encoder_options(1, "ensemble")["members"] == [str(run.checkpoint(0, "vae"))]
     path = run.prediction(1, cfg.eval_sets[0], run.row_map()["deterministic+vae-ensemble"])
@@ -138,3 +149,51 @@ def test_a_run_joins_the_vaes_of_its_other_seeds(tmp_path):
     before = path.stat().st_mtime_ns
     reproduce(cfg, out, seeds=2, workers=1, progress=False)
     assert path.stat().st_mtime_ns == before
+
+
+
+def _script(name: str):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / name
+    spec = importlib.util.spec_from_file_location(name[:-3], path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_record_and_its_page_section(two_seeds, tmp_path):
+    import json
+
+    from ppl_ood.atomic import read_sealed_json
+    from ppl_ood.experiment.vae_ensemble import set_summaries
+
+    cfg, out = two_seeds
+    docs = tmp_path / "docs"
+    rec_file = docs / "generative" / "records" / "tiny_ensemble.json"
+    fig = docs / "generative" / "tiny" / "members.png"
+    assert _script("vae_ensemble.py").main(["--run", str(out), "--out", str(rec_file),
+                                            "--figure", str(fig)]) == 0  # fmt: skip
+    record, problem = read_sealed_json(rec_file)
+    assert problem is None and fig.is_file() and record["figure"] == "../tiny/members.png"
+    assert [m["seed"] for m in record["members"]] == [0, 1]
+    dis = record["disagreement"]
+    assert set(dis) == set(cfg.eval_sets) and dis["train"]["ratio"] == pytest.approx(1.0)
+    assert all(v["levels"] > 0 for v in dis.values())  # two differently seeded VAEs differ
+    cones = record["sets"]["test_cones"]
+    assert cones["unfamiliar"]["crashes_2s"] > 0
+    e = cones["families"]["bbb"]
+    assert e["rows"]["ensemble"]["method"] == "BBB + VAE ensemble"
+    assert e["ensemble_minus_vae"]["all"] == pytest.approx(
+        e["rows"]["ensemble"]["mean_averted"] - e["rows"]["vae"]["mean_averted"])
+    page = docs / "generative.md"
+    text = _script("generative_page.py").build_page([], page, ensembles=[rec_file])
+    assert "## 3. A generative model with its own uncertainty" in text
+    assert "BBB | " in text and "](generative/tiny/members.png)" in text
+    # a report without the rows is refused with the command that adds them
+    metrics = json.loads((out / "metrics.json").read_text())
+    for s in metrics["sets"].values():
+        s["table"]["rows"] = [r for r in s["table"]["rows"] if "ensemble" not in r["method"]]
+    with pytest.raises(ValueError, match="extend the run with the encoder 'ensemble'"):
+        set_summaries(metrics, ["bbb"])

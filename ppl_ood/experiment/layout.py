@@ -76,8 +76,7 @@ class Row:
 
     @property
     def label(self) -> str:
-        """The table label: ``BBB + VAE``, ``Deterministic (recon-trained) + VAE (MCMC)``,
-        ``BBB + VAE ensemble``."""
+        """The table label: ``BBB + VAE``, ``Deterministic (recon-trained) + VAE (MCMC)``."""
         name = DISPLAY.get(self.family, self.family)
         if self.recon:
             name += " (recon-trained)"

@@ -358,7 +358,7 @@ def figure_images(run, seed: int) -> list[tuple[str, list[str], int]]:
     return out
 
 
-def _decoded(vae, x, decode: str, draws: int, seed: int):
+def decoded_images(vae, x, decode: str, draws: int, seed: int):
     """``draws`` reconstructions of ``x`` (N, 3, H, W) as ``decode`` says: (N, draws, H, W, 3)."""
     import torch
 
@@ -393,7 +393,7 @@ def figures(runs: dict[str, Any], seed: int, out: Path) -> dict[str, str]:
     for name, run in runs.items():
         vae = load_vae(run.checkpoint(seed, "vae"))
         decode = run.cfg.vae["decode"]
-        rec = _decoded(vae, xt, decode, 2, seed)
+        rec = decoded_images(vae, xt, decode, 2, seed)
         fig = reconstructions_figure(x, rec, labels, groups=labels,
                                      title=f"{name} (decode {decode})")
         path = save_figure(fig, run.root / "figures" / "variant_reconstructions.png")
