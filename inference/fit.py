@@ -170,6 +170,7 @@ def fit_svi(
     resume: bool = False,
     index: Tensor | None = None,
     desc: str = "train",
+    transform: Callable[[list[Tensor]], list[Tensor]] | None = None,
 ) -> TrainRecord:
     """Train ``target``'s parameters by SVI with early stopping; restore the best weights.
 
@@ -188,6 +189,9 @@ def fit_svi(
         index: ``(N,)`` rows of ``arrays`` that form the training set (bootstrap resamples),
             else all rows.
         desc: Progress-bar label.
+        transform: Applied to each minibatch (the sliced tensors, in order) before its step,
+            drawing from the training stream: fresh VAE reconstructions of its images
+            (:func:`ppl_ood.workflow.fresh_reconstructions`). ``None``: the rows as they are.
 
     Returns:
         The :class:`TrainRecord`; ``target`` holds the weights of its best epoch.
@@ -228,7 +232,10 @@ def fit_svi(
         with pyro.validation_enabled(cfg.pyro_validation), autocast(cfg.precision, device):
             for b0 in range(0, n, cfg.batch_size):
                 idx = order[b0 : b0 + cfg.batch_size]
-                total += svi.step(*(rows(a, idx) for a in arrays), num_data=n)
+                batch = [rows(a, idx) for a in arrays]
+                if transform is not None:
+                    batch = transform(batch)
+                total += svi.step(*batch, num_data=n)
                 bar.update(1)
         train_loss = total / steps_per_epoch / n
         if not math.isfinite(train_loss):

@@ -59,8 +59,9 @@ def family_val_fn(fam, val_arrays, cfg: TrainConfig) -> Callable[[], float]:
 
 
 def fit_family(
-    fam, train_arrays, val_arrays, cfg, out_dir=None, resume=False, index=None, desc=None
-) -> TrainRecord:
+    fam, train_arrays, val_arrays, cfg, out_dir=None, resume=False, index=None, desc=None,
+    transform=None,
+) -> TrainRecord:  # fmt: skip
     """Fit one (non-ensemble) family by :func:`fit_svi` with its own model, guide and ELBO.
 
     Args:
@@ -72,6 +73,7 @@ def fit_family(
         resume: Continue an interrupted run.
         index: ``(N',)`` training rows (a bootstrap resample), else all.
         desc: Progress-bar label.
+        transform: A minibatch transform (:func:`~ppl_ood.inference.fit.fit_svi`), or None.
     """
     fam.train()
     record = fit_svi(
@@ -87,6 +89,7 @@ def fit_family(
         resume=resume,
         index=index,
         desc=desc or f"train {fam.family_name}",
+        transform=transform,
     )
     record.num_val = int(val_arrays[0].shape[0])
     fam.eval()

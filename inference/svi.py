@@ -169,6 +169,7 @@ def train_family(
     workers: int = 1,
     resume: bool = False,
     provenance: dict | None = None,
+    transform: Any = None,
 ) -> TrainRecord:
     """Fit a predictor family by SVI (``fam.model``, ``fam.guide``, ``fam.elbo()``).
 
@@ -183,14 +184,24 @@ def train_family(
         workers: Processes for the bootstrap members (other families train in this process).
         resume: Continue an interrupted run from ``out_dir``.
         provenance: Data provenance stored in the checkpoint.
+        transform: A minibatch transform (``(images, actions, collided)`` -> the same) applied
+            before each step (:func:`~ppl_ood.inference.fit.fit_svi`): fresh reconstructions.
+            Not for ensembles (their members train in worker processes).
 
     Returns:
         The :class:`TrainRecord` (the family holds the best weights afterwards).
 
     Raises:
         ValueError: If ``train`` or ``val`` is not Motions-like, has a wrong shape, dtype or
-            range (the message names the tensor), or ``val`` is empty.
+            range (the message names the tensor), ``val`` is empty, or a ``transform`` is
+            given for an ensemble.
     """
+    if transform is not None and getattr(fam, "is_ensemble", False):
+        raise ValueError(
+            f"transform: family {fam.family_name!r} is an ensemble, whose members train in "
+            "worker processes; fresh reconstructions train the other families only (use "
+            "recon_mode = 'frozen' for it)"
+        )
     device = resolve_device(cfg.device, "device")
     train_arrays = to_device(device, *_arrays(train, "train", with_labels=True))
     val_arrays = to_device(device, *_arrays(val, "val", with_labels=True))
@@ -198,7 +209,8 @@ def train_family(
     if getattr(fam, "is_ensemble", False):
         record = train_ensemble(fam, train_arrays, val_arrays, cfg, out_dir, workers, resume)
     else:
-        record = fit_family(fam, train_arrays, val_arrays, cfg, out_dir, resume)
+        record = fit_family(fam, train_arrays, val_arrays, cfg, out_dir, resume,
+                            transform=transform)  # fmt: skip
     if out_dir is not None:
         from ppl_ood.models.io import save_family
 

@@ -114,6 +114,31 @@ def reconstruct(vae, images, seed: int, chunk: int = 1024):
     return out
 
 
+#: How a predictor trained on reconstructions sees them: ``frozen``, one sampled reconstruction
+#: of each training image drawn before training (:func:`reconstruct`); ``fresh``, a new one of
+#: each minibatch image at every step (:func:`fresh_reconstructions`), so that over the epochs
+#: the predictor sees the spread of p(x | z), z ~ q(z | x*) rather than one draw of it.
+RECON_MODES = ("frozen", "fresh")
+
+
+def fresh_reconstructions(vae):
+    """A minibatch transform: its images replaced by new draws x ~ p(x | z), z ~ q(z | x*).
+
+    The draws come from the training stream (seeded by the training seed), so a run is
+    reproducible; for :func:`~ppl_ood.inference.fit.fit_svi`'s ``transform``.
+    """
+    import torch
+
+    def transform(batch):
+        images, *rest = batch
+        with torch.no_grad():
+            mu, sd = vae.encode(images)  # (b, D) each
+            x = vae.sample_x(mu + sd * torch.randn_like(mu)).clamp(0, 1)  # (b, 3, 36, 64)
+        return [x, *rest]
+
+    return transform
+
+
 def train_from_files(
     model: Any,
     files: list[str],
@@ -125,6 +150,7 @@ def train_from_files(
     workers: int = 1,
     force_resume: bool = False,
     restart_on_mismatch: bool = False,
+    recon_mode: str = "frozen",
 ) -> Any:
     """Train ``model`` (the VAE or a family) on the motions of ``files`` into checkpoint ``out``.
 
@@ -147,6 +173,11 @@ def train_from_files(
         force_resume: Continue even so (the checkpoint then mixes two runs' epochs).
         restart_on_mismatch: Instead of refusing, drop the other run's resume state and start
             over (what an experiment stage wants).
+        recon_mode: With ``recon_vae``, one of :data:`RECON_MODES`: ``frozen`` (one sampled
+            reconstruction per image, drawn before training) or ``fresh`` (a new one per
+            minibatch image at every step; validation keeps one frozen draw, so that early
+            stopping compares epochs on the same images). The checkpoint's provenance records
+            ``fresh``.
 
     Returns:
         The :class:`~ppl_ood.inference.records.TrainRecord`.
@@ -159,30 +190,43 @@ def train_from_files(
     import pyro
 
     from ppl_ood.checkpoint import checkpoint_sha256, provenance
+    from ppl_ood.config import unknown_name
     from ppl_ood.inference.svi import train_family, train_vae
     from ppl_ood.lock import output_lock
     from ppl_ood.models.vae import VAE
 
+    if recon_mode not in RECON_MODES:
+        raise unknown_name("recon_mode", recon_mode, RECON_MODES)
+    fresh = bool(recon_vae) and recon_mode == "fresh"
     with output_lock(out, "--out", "ppl-ood train"):  # one writer per checkpoint
         files = [str(f) for f in files]
         prov = provenance(files)
         refuse_duplicates(prov["files"])
         kind = "vae" if isinstance(model, VAE) else f"family:{model.family_name}"
-        check_resume(out, resume, _resume_request(model, cfg, prov, val_fraction, recon_vae),
-                     force=force_resume, restart=restart_on_mismatch, kind=kind)  # fmt: skip
+        request = _resume_request(model, cfg, prov, val_fraction, recon_vae)
+        if fresh:
+            request["recon_mode"] = "fresh"
+        check_resume(out, resume, request, force=force_resume, restart=restart_on_mismatch,
+                     kind=kind)  # fmt: skip
         train, val = load_rows(files).split(val_fraction, seed=cfg.seed)
+        transform = None
         if recon_vae:
             from ppl_ood.models.io import load_vae
 
             vae = load_vae(recon_vae)
-            train.images = reconstruct(vae, train.images, seed=cfg.seed)
+            if fresh:
+                transform = fresh_reconstructions(vae)
+                prov["recon_mode"] = "fresh"
+            else:
+                train.images = reconstruct(vae, train.images, seed=cfg.seed)
             val.images = reconstruct(vae, val.images, seed=cfg.seed + 1)
             prov["recon_of_sha256"] = checkpoint_sha256(recon_vae)
         if isinstance(model, VAE):
             return train_vae(model, train, val, cfg, out_dir=out, resume=resume, provenance=prov)
         pyro.set_rng_seed(cfg.seed)
         return train_family(
-            model, train, val, cfg, out_dir=out, workers=workers, resume=resume, provenance=prov
+            model, train, val, cfg, out_dir=out, workers=workers, resume=resume, provenance=prov,
+            transform=transform,
         )
 
 

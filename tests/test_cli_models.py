@@ -30,7 +30,7 @@ def test_unknown_encoder_lists_valid_names(tmp_path, capsys, tiny_h5):
     code, err = run(["predict", "--vae", tmp_path, "--predictor", tmp_path, "--encoder", "vi",
                      "--data", tiny_h5, "--out", tmp_path / "o.json"], capsys)  # fmt: skip
     assert code == 2
-    assert "--encoder: unknown name 'vi'" in err and "amortized, mcmc, none" in err
+    assert "--encoder: unknown name 'vi'" in err and "amortized, ensemble, mcmc, none" in err
 
 
 def test_predict_needs_vae_unless_encoder_none(tmp_path, capsys, tiny_h5):

@@ -180,7 +180,8 @@ for s in ("test", "test_dark_ceiling"):
 
 # %%
 dark = band["test_dark_ceiling"]
-vae_rows = {Row(f, "amortized").label for f in cfg.families}
+recon_rows = {Row(f, "amortized", recon=True).label for f in cfg.recon_families}
+vae_rows = {Row(f, "amortized").label for f in cfg.families} | recon_rows
 tut.claim("under the dark ceiling every family averts more crashes with the VAE (50-90 %), and "
           "the bootstrap interval of every gain lies above 0",
           all(g["gain"] > 0 and g["low"] > 0 for g in gains["test_dark_ceiling"].values()),
@@ -205,3 +206,26 @@ train = [v for k, v in band[TRAIN_SET].items() if k != "NLL"]
 tut.claim("in the training environments every family, with or without the VAE, is within "
           "10 points of the others", max(train) - min(train) < 10,
           spread=max(train) - min(train))
+
+# %% [markdown]
+# ## The row trained on reconstructions
+#
+# Every predictor above was trained on raw images and, with the VAE, reads decoded analogues:
+# images it never saw in training, with their own colour noise and blur (chapter 4). The row
+# "Deterministic (recon-trained) + VAE" is the deterministic predictor trained instead on one
+# sampled reconstruction x ~ p(x | z), z ~ q(z | x*) of each training image (frozen before
+# training; `recon_families` in the experiment's TOML) and queried like the others through
+# the VAE. If the mismatch between raw training images and decoded test inputs were what held
+# the VAE rows back, this row would avert more crashes than Deterministic + VAE. The gain
+# below is the recon-trained row minus Deterministic + VAE, with the same bootstrap over
+# motions as above.
+
+# %%
+recon = {}
+for s in SETS:
+    recon[s] = tut.gains(s, {f: (Row(f, "amortized", recon=True).key, Row(f, "amortized").key)
+                             for f in cfg.recon_families})
+    tut.say(f"{s}: recon-trained + VAE minus + VAE (points, mean over 50-90 %): " + ", ".join(
+        f"{f} {g['gain']:+.1f} [{g['low']:+.1f}, {g['high']:+.1f}]" for f, g in recon[s].items()))
+tut.say("levels the recon-trained row reaches with beta < 0: " + "; ".join(
+    f"{s} {', '.join(below[s][k]) or 'none'}" for s in SETS for k in sorted(recon_rows)))

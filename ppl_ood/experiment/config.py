@@ -100,6 +100,10 @@ class ExperimentConfig:
         lr: Adam learning rate.
         patience: Early-stopping patience in epochs.
         recon_families: Families also trained on VAE reconstructions of the training images.
+        recon_mode: How those see the reconstructions (:data:`ppl_ood.workflow.RECON_MODES`):
+            ``frozen`` (default), one sampled reconstruction per training image drawn before
+            training; ``fresh``, a new one of each minibatch image at every step (not for
+            ensembles).
         samples: Monte Carlo samples S per decision (the paper: 100).
         ttc: Time-to-collision method (:class:`ppl_ood.evaluation.ttc.TTCMethod`).
         test_motions: Motions evaluated per test environment (a seeded subset).
@@ -159,6 +163,7 @@ class ExperimentConfig:
     drive_steps: int = 0
     plugins: tuple[str, ...] = ()
     precision: str = "fp32"
+    recon_mode: str = "frozen"
     device: str = field(default="cpu", compare=False)
     backend: str = field(default="local", compare=False)
     ray_address: str = field(default="", compare=False)
@@ -199,6 +204,10 @@ class ExperimentConfig:
         t = self.encoder_options.get(encoder, {})
         return {k: v for k, v in t.items() if k not in ENCODER_EXPERIMENT_KEYS}
 
+
+#: Settings added after run folders were first made, with the value such a run used: a stored
+#: config without one is read with it (``RunLayout.read_config``), so the run still matches.
+ADDED_SETTINGS: dict[str, Any] = {"recon_mode": "frozen"}
 
 #: The ``[vae]`` keys and their defaults (``ppl_ood.models.vae.VAE``'s, plus decode and epochs).
 VAE_DEFAULTS: dict[str, Any] = {

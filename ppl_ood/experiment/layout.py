@@ -209,6 +209,10 @@ class RunLayout:
             and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
         ):
             problem = "is not the config of a run (no experiment table or no list of seeds)"
+        if problem is None:  # a setting added since the run was made: the value it used
+            from ppl_ood.experiment.config import ADDED_SETTINGS
+
+            obj["experiment"] = {**ADDED_SETTINGS, **obj["experiment"]}
         if problem is not None:
             raise RunConfigError(
                 f"{path}: {problem}; config.json is written by the run alone: remove it and "

@@ -331,6 +331,16 @@ def validate_parts(cfg: ExperimentConfig, where: str) -> None:
     bad = [f for f in cfg.recon_families if f not in cfg.families]
     if bad:
         raise ValueError(f"{where}: recon_families must be among families {cfg.families}")
+    from ppl_ood.workflow import RECON_MODES
+
+    if cfg.recon_mode not in RECON_MODES:
+        raise unknown_name(f"{where}: recon_mode", cfg.recon_mode, RECON_MODES)
+    ens = [f for f in cfg.recon_families if getattr(FAMILIES.get(f, "family"), "is_ensemble", 0)]
+    if cfg.recon_mode == "fresh" and ens:
+        raise ValueError(
+            f"{where}: recon_mode = 'fresh' trains non-ensemble families only, and "
+            f"recon_families has {ens}; drop them from recon_families or use 'frozen'"
+        )
     for fam, table in cfg.family_options.items():
         # A table of a registered family that this preset does not list is kept, unused.
         FAMILIES.get(fam, f"{where}: [families.{fam}]")

@@ -197,6 +197,7 @@ class Run(RunLayout):
             family=fam,
             options=self.cfg.family_kwargs(fam),
             vae=str(self.checkpoint(seed, "vae")) if recon else None,
+            **({"recon_mode": "fresh"} if recon and self.cfg.recon_mode == "fresh" else {}),
         )
 
     def train(self, seed: int) -> None:

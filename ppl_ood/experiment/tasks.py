@@ -212,6 +212,7 @@ def checkpoint_matches(spec: dict, model_config: dict, train_config: dict) -> bo
         and got == want
         and sums == _expected_checksums(spec["train_files"])
         and prov.get("recon_of_sha256") == (None if vae is None else checkpoint_sha256(vae))
+        and prov.get("recon_mode", "frozen") == spec.get("recon_mode", "frozen")
     )
 
 
@@ -241,7 +242,8 @@ def train_task(spec: dict) -> dict:
     ``device`` off the CPU); the
     VAE also ``vae_config`` (its constructor options); families also ``family``, ``options``
     (constructor options) and ``vae`` (a VAE checkpoint folder: train on its reconstructions
-    of the images, else None).
+    of the images, else None), with ``recon_mode`` ``fresh`` for new reconstructions at every
+    step (absent: ``frozen``).
     The work is :func:`ppl_ood.workflow.train_from_files`, the entry of ``ppl-ood train``, so a
     checkpoint the CLI made with the same settings is accepted as this stage's output.
     """
@@ -282,6 +284,7 @@ def train_task(spec: dict) -> dict:
         recon_vae=spec.get("vae"),
         resume=True,
         restart_on_mismatch=True,
+        recon_mode=spec.get("recon_mode", "frozen"),
     )
     return {
         "out": spec["out"],

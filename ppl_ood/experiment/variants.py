@@ -52,7 +52,14 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "kl-4": {"kl_weight": 4.0},
     "latent-16": {"latent_dim": 16},
     "decode-mean": {"decode": "mean"},
+    "recon-frozen": {"recon_mode": "frozen"},
+    "recon-fresh": {"recon_mode": "fresh"},
 }
+#: Options of a variant outside ``[vae]``: how the base run's rows trained on reconstructions
+#: are trained (``recon_mode``; :data:`ppl_ood.workflow.RECON_MODES`). A variant that names one
+#: keeps the base run's ``recon_families`` (its VAE and other predictors stay the base run's);
+#: the other variants evaluate no such row.
+PREDICTOR_OPTIONS = ("recon_mode",)
 #: The study's own record in its folder.
 STUDY_FILE = "variants.json"
 #: A variant's selection columns, cached in its folder (sealed, with the request they answer).
@@ -64,7 +71,7 @@ NLL_SAMPLES = 64
 #: Training settings of the VAE that are not part of its training (prediction-time only).
 PREDICTION_ONLY = ("decode",)
 #: Experiment settings a variant does not take from its base run (what it evaluates).
-EVALUATED = ("encoders", "encoder_options", "recon_families")
+EVALUATED = ("encoders", "encoder_options", "recon_families", "recon_mode")
 #: The named images of the reconstruction figure: (label, evaluated set), where the set exists.
 FIGURE_SETS = (("training", "train"), ("dark ceiling", "test_dark_ceiling"),
                ("walls and floor", "test"))  # fmt: skip
@@ -80,17 +87,24 @@ RULE = (
 
 
 def check_options(options: dict) -> dict:
-    """Refuse an option that is not of the ``[vae]`` table; return the options.
+    """Refuse an option that is neither of the ``[vae]`` table nor :data:`PREDICTOR_OPTIONS`.
 
     Raises:
         ValueError: For an unknown key, a key of another table (a variant changes the VAE
-            alone), or a value the ``[vae]`` table refuses.
+            alone, or how the rows trained on reconstructions are trained), or a value the
+            ``[vae]`` table refuses.
     """
+    from ppl_ood.config import unknown_name
     from ppl_ood.experiment.config import SETTINGS, VAE_DEFAULTS
     from ppl_ood.experiment.load import resolve_vae
+    from ppl_ood.workflow import RECON_MODES
 
     if not isinstance(options, dict):
         raise ValueError(f"options: expected a dict of [vae] options, got {options!r}")
+    if "recon_mode" in options and options["recon_mode"] not in RECON_MODES:
+        raise unknown_name("options: recon_mode", options["recon_mode"], RECON_MODES)
+    predictor = {k: options[k] for k in PREDICTOR_OPTIONS if k in options}
+    options = {k: v for k, v in options.items() if k not in PREDICTOR_OPTIONS}
     other = sorted(k for k in options if k not in VAE_DEFAULTS and k in SETTINGS)
     if other:
         raise ValueError(
@@ -104,14 +118,15 @@ def check_options(options: dict) -> dict:
             f"options: unknown [vae] option(s) {unknown}; valid: {', '.join(VAE_DEFAULTS)}"
         )
     resolve_vae(dict(options), "options")  # the types and bounds of a [vae] table
-    return dict(options)
+    return {**options, **predictor}
 
 
 def variant_vae(stored_vae: dict, options: dict) -> dict:
     """The resolved ``[vae]`` table of a variant: the base run's with ``options`` on top."""
     from ppl_ood.experiment.load import resolve_vae
 
-    return resolve_vae({**stored_vae, **check_options(options)}, "options")
+    vae = {k: v for k, v in check_options(options).items() if k not in PREDICTOR_OPTIONS}
+    return resolve_vae({**stored_vae, **vae}, "options")
 
 
 def base_layout(base_run: Path, seed: int) -> tuple[RunLayout, dict]:
@@ -152,7 +167,15 @@ def variant_config(stored: dict, options: dict):
     from ppl_ood.experiment.swap import ENCODERS, stored_config
 
     vae = variant_vae(stored["vae"], options)
-    return stored_config(stored, vae=vae, encoders=list(ENCODERS), recon_families=[])
+    if "recon_mode" not in options:
+        return stored_config(stored, vae=vae, encoders=list(ENCODERS), recon_families=[])
+    if not stored.get("recon_families"):
+        raise ValueError(
+            "options: recon_mode changes the rows trained on reconstructions, and the base run "
+            "has none (recon_families = []); use a base run with recon_families"
+        )
+    return stored_config(stored, vae=vae, encoders=list(ENCODERS),
+                         recon_mode=options["recon_mode"])  # fmt: skip
 
 
 def _vae_training(exp: dict) -> dict:
@@ -220,8 +243,9 @@ def variant_run(
     with output_lock(out, "out", "variant_run"):
         run.write_config()  # refuses a folder of other settings
         copy_motions(base, run, (*cfg.train_envs, *cfg.test_envs))
-        for fam in cfg.families:  # trained on raw images: the VAE plays no part
-            s, d = base.checkpoint(seed, fam), run.checkpoint(seed, fam)
+        recon = [Row(f, "amortized", recon=True).model for f in cfg.recon_families]
+        for fam in [*cfg.families, *recon]:  # raw images: the VAE plays no part; the recon rows
+            s, d = base.checkpoint(seed, fam), run.checkpoint(seed, fam)  # are retrained if other
             if not same_checkpoint(s, d):
                 d.parent.mkdir(parents=True, exist_ok=True)
                 copy_checkpoint(s, d)
@@ -273,6 +297,7 @@ def set_summary(metrics: dict, families: list[str]) -> dict:
     from ppl_ood.experiment.swap import row_summary
 
     out = {}
+    labels = {r["method"] for r in metrics["sets"][TRAIN_SET]["table"]["rows"]}
     for eval_set in metrics["sets"]:
         out[eval_set] = {}
         for fam in families:
@@ -282,6 +307,14 @@ def set_summary(metrics: dict, families: list[str]) -> dict:
             ratio = w["ttc_std_mean"] / ref if ref > 0 else None
             out[eval_set][fam] = {"with_vae": w, "without": wo, "gain": vae_gain(w, wo),
                                   "ttc_std_ratio": ratio}  # fmt: skip
+            rrow = Row(fam, "amortized", recon=True)
+            if rrow.label in labels:  # the row trained on reconstructions, against + VAE
+                r = row_summary(metrics, eval_set, rrow)
+                ref = row_summary(metrics, TRAIN_SET, rrow)["ttc_std_mean"]
+                out[eval_set][fam]["recon"] = {
+                    "row": r, "minus_vae": vae_gain(r, w),
+                    "ttc_std_ratio": r["ttc_std_mean"] / ref if ref > 0 else None,
+                }  # fmt: skip
     return out
 
 
@@ -609,5 +642,33 @@ def variants_markdown(study: dict) -> list[str]:
                              f"[{_signed(c['gain']['all'])}] · {ratio}")  # fmt: skip
             label = f"**{name}**" if name == chosen else name
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append("")
+    recon = {name: r for name, r in v.items() if "failed" not in r
+             and any("recon" in c for c in r["sets"][study["sets"][0]].values())}  # fmt: skip
+    if recon:
+        lines += [
+            "#### Rows trained on reconstructions",
+            "",
+            "Recon-trained + VAE minus + VAE of the same family (points of crashes averted), "
+            "mean over the levels both reach with beta >= 0 (–: none), in brackets over the "
+            "whole curve, then the recon-trained row's mean crashes averted (50-90 %) and its "
+            "TTC-std ratio.",
+            "",
+            "| variant | row | " + " | ".join(study["sets"]) + " |",
+            "|:--|:--|" + "--:|" * len(study["sets"]),
+        ]
+        for name, r in recon.items():
+            for fam in fams:
+                if "recon" not in r["sets"][study["sets"][0]][fam]:
+                    continue
+                cells = []
+                for eval_set in study["sets"]:
+                    c = r["sets"][eval_set][fam]["recon"]
+                    ratio = "–" if c["ttc_std_ratio"] is None else f"{c['ttc_std_ratio']:.2f}"
+                    cells.append(f"{_signed(c['minus_vae']['beta_nonneg'])} "
+                                 f"[{_signed(c['minus_vae']['all'])}] · "
+                                 f"{c['row']['mean_averted']:.1f} · {ratio}")  # fmt: skip
+                label = Row(fam, "amortized", recon=True).label
+                lines.append(f"| {name} | {label} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines

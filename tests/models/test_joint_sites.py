@@ -10,7 +10,7 @@ from pyro.poutine.util import prune_subsample_sites
 
 from ppl_ood.inference.predictive import SinglePassPredictive
 from ppl_ood.models.families import get_family
-from ppl_ood.models.joint import SITES, DecodeMode, amortized_guide, joint_model
+from ppl_ood.models.joint import MEMBER_SITE, SITES, DecodeMode, amortized_guide, joint_model
 from ppl_ood.models.vae import VAE
 
 TINY_NET = {"channels": (4, 4, 4, 4), "feature_dim": 8, "embed_dim": 4, "hidden_dim": 8,
@@ -31,7 +31,8 @@ def test_joint_trace_has_documented_sites(parts):
     vae, fam, images, actions = parts
     tr = prune_subsample_sites(poutine.trace(joint_model).get_trace(vae, fam, images, actions, S))
     names = [n for n, s in tr.nodes.items() if s["type"] == "sample"]
-    assert names == ["w", "z", "x_star", "x", "probs", "y"] and set(names) == set(SITES)
+    assert names == ["w", "z", "x_star", "x", "probs", "y"]
+    assert set(names) == set(SITES) - {MEMBER_SITE}  # "member": only for an ensemble of VAEs
     p = fam.num_weights
     assert tr.nodes["w"]["value"].shape == (S, 1, p)
     assert tr.nodes["z"]["value"].shape == (S, B, D)
