@@ -114,8 +114,8 @@ def _ensemble_section(record_file: Path, out: Path) -> list[str]:
     if record.get("figure"):
         fig = (record_file.parent / record["figure"]).resolve()
         rel = Path(os.path.relpath(fig, out.parent.resolve())).as_posix()
-        parts.append(f"Each member's reconstruction of the same images, one draw each "
-                     f"({record['experiment']}):\n")
+        parts.append(f"Each member's mean decoding of one draw of its q(z | x*), the same "
+                     f"images ({record['experiment']}):\n")
         parts.append(f"![{record['experiment']} ensemble members' reconstructions]({rel})\n")
     return parts
 

@@ -19,7 +19,7 @@ has them), and the members' **disagreement**: the standard deviation across memb
 mean decodings of the encoder means, in 8-bit levels, averaged over pixels and the set's first
 :data:`DISAGREEMENT_MOTIONS` evaluated motions, and its ratio to that on ``train``: whether
 familiar images decode alike in every member and unfamiliar ones do not.
-:func:`members_figure` draws each member's reconstructions of the figure images of the variant
+:func:`members_figure` draws each member's mean decoding of the figure images of the variant
 study (training, dark ceiling, walls and floor, near a cone); :func:`ensemble_markdown` writes
 the tables of ``docs/generative.md``.
 """
@@ -143,7 +143,12 @@ def disagreement(run, vaes: list, seed: int = 0, motions: int = DISAGREEMENT_MOT
 
 
 def members_figure(run, vaes: list, labels: list[str], seed: int, path: Path) -> Path:
-    """Each member's reconstructions (one draw, decoded as the run decodes) of the figure images."""
+    """Each member's mean decoding of one draw of its q(z | x*), of the figure images.
+
+    The mean decoding (not a sampled one) shows where the members disagree about the scene;
+    a sampled decoding adds each member's per-pixel noise on top (the variant study's
+    figures show those).
+    """
     from ppl_ood.experiment.figures import read_images
     from ppl_ood.experiment.variants import decoded_images, figure_images
     from ppl_ood.figures.common import save_figure
@@ -154,8 +159,7 @@ def members_figure(run, vaes: list, labels: list[str], seed: int, path: Path) ->
     x = np.concatenate([read_images(files, [i]) for _, files, i in shown])  # (N, 36, 64, 3)
     names = [lab for lab, _, _ in shown]
     xt = images_from_uint8(x)
-    decode = run.cfg.vae["decode"]
-    rows = {lab: decoded_images(v, xt, decode, 1, seed)[:, 0] for lab, v in zip(labels, vaes)}
+    rows = {lab: decoded_images(v, xt, "mean", 1, seed)[:, 0] for lab, v in zip(labels, vaes)}
     fig = settings_reconstructions_figure(x, rows, names, groups=names)
     return Path(save_figure(fig, path))
 
