@@ -325,3 +325,20 @@ def test_json_is_strict_and_files_get_the_mode_open_gives(made, tmp_path):
     assert write_text_atomic(tmp_path / "t.txt", "x").stat().st_mode & 0o777 == _mode()
     for f in ("model.safetensors", "meta.json"):
         assert (made["det"] / f).stat().st_mode & 0o777 == _mode(), f
+
+
+def test_a_request_without_a_vae_ignores_decode(tmp_path):
+    """Rows without a VAE decode nothing: their requests drop ``decode``, and files written
+    before they did (with ``decode`` in the request) are still the run's own."""
+    from ppl_ood.experiment.tasks import result_done, write_result
+
+    arrays = {"index": np.arange(3), "ttc_mean": np.zeros(3)}
+    old = {"vae_sha256": None, "decode": "sample", "seed": 0}
+    write_result(tmp_path / "none.h5", arrays, old, 1.0)
+    assert result_done(tmp_path / "none.h5", {"vae_sha256": None, "seed": 0})
+    assert result_done(tmp_path / "none.h5", {"vae_sha256": None, "decode": "mean", "seed": 0})
+    assert not result_done(tmp_path / "none.h5", {"vae_sha256": None, "seed": 1})
+    with_vae = {"vae_sha256": "ab", "decode": "sample", "seed": 0}
+    write_result(tmp_path / "vae.h5", arrays, with_vae, 1.0)
+    assert not result_done(tmp_path / "vae.h5", {**with_vae, "decode": "mean"})  # it decodes
+    assert result_done(tmp_path / "vae.h5", with_vae)

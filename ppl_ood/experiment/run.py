@@ -298,9 +298,13 @@ class Run(RunLayout):
         return False
 
     def _predict_spec(self, seed: int, row: Row, base: dict, idx: list[int], eval_set: str):
+        from ppl_ood.registry import ENCODERS
+
         c = self.cfg
         where = c.encoder_setting(row.encoder)
         n = where["motions"]
+        if not ENCODERS.get(row.encoder, "encoders").needs_vae:  # nothing is decoded
+            base = {k: v for k, v in base.items() if k != "decode"}
         return {
             **base,
             "indices": idx[:n] if n else idx,

@@ -118,7 +118,21 @@ def result_done(path: str | Path, request: dict) -> bool:
     if problem is not None:
         warnings.warn(f"{path}: {problem}; recomputing it", StaleResultWarning, stacklevel=2)
         return False
-    return stored_request(path) == json.loads(json.dumps(request, sort_keys=True))
+    stored = stored_request(path)
+    return stored is not None and _comparable(stored) == _comparable(
+        json.loads(json.dumps(request, sort_keys=True))
+    )
+
+
+def _comparable(request: dict) -> dict:
+    """A request less what its result cannot depend on: ``decode`` of a row without a VAE.
+
+    Requests written before rows without a VAE dropped ``decode`` still hold it; compared
+    without it, their files stay the run's own.
+    """
+    if request.get("vae_sha256", "") is None:
+        return {k: v for k, v in request.items() if k != "decode"}
+    return request
 
 
 def stored_request(path: str | Path) -> dict | None:
