@@ -92,3 +92,23 @@ def test_a_run_made_before_the_setting_still_matches(tiny_data, tmp_path):
     spec = Run(fresh, tmp_path / "old")._family_spec(0, "deterministic", True)
     assert spec["recon_mode"] == "fresh"
     assert "recon_mode" not in run._family_spec(0, "deterministic", True)
+
+
+def test_the_vae_table_sets_init_log_scale(tmp_path):
+    """[vae] init_log_scale reaches the VAE; a run made before the key existed still matches."""
+    from ppl_ood.atomic import read_sealed_json, write_json_atomic
+
+    cfg = load_experiment(TINY_EXPERIMENT, "quick",
+                          {**TINY_RUN, "vae": {"epochs": 1, "pixel_scale": "fixed",
+                                               "init_log_scale": -2.0}})  # fmt: skip
+    assert VAE(**cfg.vae_config()).log_scale.flatten().tolist() == [-2.0] * 3
+    with pytest.raises(ValueError, match="below MIN_LOG_SCALE"):
+        load_experiment(TINY_EXPERIMENT, "quick", {**TINY_RUN, "vae": {
+            "pixel_scale": "fixed", "init_log_scale": -19.0}})  # fmt: skip
+    plain = load_experiment(TINY_EXPERIMENT, "quick", TINY_RUN)
+    run = Run(plain, tmp_path / "old")
+    run.write_config()
+    conf, _ = read_sealed_json(run.config_file)
+    del conf["experiment"]["vae"]["init_log_scale"]  # as a run of an earlier commit wrote it
+    write_json_atomic(run.config_file, conf, seal=True)
+    run.write_config()  # the same settings: no refusal

@@ -6,7 +6,7 @@ An experiment is a TOML file (``ppl_ood/experiment/presets/<name>.toml``, or a u
   (modules imported before anything else, where user families / encoders / rules register);
 - ``[common]``: settings shared by all presets; ``[presets.<P>]`` overrides them per preset;
 - ``[vae]``: the VAE (``likelihood``, ``pixel_scale``, ``latent_dim``, ``kl_weight``,
-  ``decode``, ``epochs``);
+  ``decode``, ``epochs``, ``init_log_scale``);
 - ``[families.<name>]``: constructor options of a family (``num_members`` of ``bootstrap``,
   ``prior`` of ``bbb``, a plugin family's own) and optionally its decision ``rule``;
 - ``[encoders.<name>]``: where an encoder posterior is evaluated (``families``, ``motions``,
@@ -208,6 +208,8 @@ class ExperimentConfig:
 #: Settings added after run folders were first made, with the value such a run used: a stored
 #: config without one is read with it (``RunLayout.read_config``), so the run still matches.
 ADDED_SETTINGS: dict[str, Any] = {"recon_mode": "frozen"}
+#: The same for keys of the ``[vae]`` table (``init_log_scale``: the VAE's default then).
+ADDED_VAE_SETTINGS: dict[str, Any] = {"init_log_scale": -3.0}
 
 #: The ``[vae]`` keys and their defaults (``ppl_ood.models.vae.VAE``'s, plus decode and epochs).
 VAE_DEFAULTS: dict[str, Any] = {
@@ -217,6 +219,7 @@ VAE_DEFAULTS: dict[str, Any] = {
     "kl_weight": 1.0,
     "decode": "sample",
     "epochs": 10,
+    "init_log_scale": -3.0,
 }
 
 #: Keys of an ``[encoders.<name>]`` table that the experiment reads (the rest go to the encoder).

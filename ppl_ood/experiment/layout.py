@@ -210,9 +210,11 @@ class RunLayout:
         ):
             problem = "is not the config of a run (no experiment table or no list of seeds)"
         if problem is None:  # a setting added since the run was made: the value it used
-            from ppl_ood.experiment.config import ADDED_SETTINGS
+            from ppl_ood.experiment.config import ADDED_SETTINGS, ADDED_VAE_SETTINGS
 
             obj["experiment"] = {**ADDED_SETTINGS, **obj["experiment"]}
+            if isinstance(obj["experiment"].get("vae"), dict):
+                obj["experiment"]["vae"] = {**ADDED_VAE_SETTINGS, **obj["experiment"]["vae"]}
         if problem is not None:
             raise RunConfigError(
                 f"{path}: {problem}; config.json is written by the run alone: remove it and "

@@ -230,9 +230,10 @@ def resolve_vae(table: dict, where: str) -> dict[str, Any]:
             ok = isinstance(v, str)
             need = "a string"
         elif isinstance(default, float):
-            ok = not isinstance(v, bool) and isinstance(v, (int, float))
-            ok = ok and math.isfinite(v) and v > 0
-            need = "a finite number > 0"
+            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+            signed = key == "init_log_scale"  # a log-scale: any finite number
+            ok = ok and (signed or v > 0)
+            need = "a finite number" if signed else "a finite number > 0"
             if ok:
                 out[key] = float(v)
         else:
@@ -248,9 +249,17 @@ def resolve_vae(table: dict, where: str) -> dict[str, Any]:
     init = inspect.signature(VAE.__init__).parameters  # the sizes a [vae] table does not set
     try:  # the VAE's own bounds (latent_dim), before any module is built
         validate_vae_config(out["latent_dim"], init["channels"].default, out["kl_weight"],
-                            init["init_log_scale"].default)  # fmt: skip
+                            out["init_log_scale"])  # fmt: skip
     except ValueError as e:
         raise ValueError(f"{where}: {e}") from None
+    from ppl_ood.models.pixel_likelihood import MIN_LOG_SCALE
+
+    if out["pixel_scale"] == "fixed" and out["init_log_scale"] < MIN_LOG_SCALE:
+        raise ValueError(
+            f"{where}: a fixed pixel scale (pixel_scale = 'fixed') is exp(init_log_scale), and "
+            f"init_log_scale = {out['init_log_scale']} is below MIN_LOG_SCALE ({MIN_LOG_SCALE}); "
+            "give a larger init_log_scale"
+        )
     return out
 
 
