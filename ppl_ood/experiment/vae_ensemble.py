@@ -246,18 +246,22 @@ def ensemble_markdown(record: dict, sets: list[str] | None = None) -> list[str]:
     lines += [f"| {s} | {_f(dis[s]['levels'], 2)} | {_f(dis[s]['ratio'], 2)} |"
               for s in order if s in dis]  # fmt: skip
     lines.append("")
-    head = ("| family | averted: none / VAE / ensemble (mean, all levels) | ensemble - VAE "
-            "(beta >= 0; all) | AUROC 2 s: none / VAE / ensemble | TTC std ratio: VAE / "
-            "ensemble |")  # fmt: skip
+    head = ("| family | averted: none / VAE / ensemble (mean, all levels) | levels at beta >= 0: "
+            "none / VAE / ensemble | ensemble - VAE (beta >= 0; all) | AUROC 2 s: none / VAE / "
+            "ensemble | TTC std ratio: VAE / ensemble |")  # fmt: skip
+    n = len(record["levels"])
     for s in order:
         entry = record["sets"][s]
-        lines += [f"**{s}**", "", head, "|---|---|---|---|---|"]
+        lines += [f"**{s}**", "", head, "|---|---|---|---|---|---|"]
         for fam, e in entry["families"].items():
             r = e["rows"]
             ratio = e.get("ttc_std_ratio") or {}
+            averse = " / ".join(f"{sum(r[k]['beta_nonneg'])}/{n}"
+                                 for k in ("none", "vae", "ensemble"))
             lines.append(
                 f"| {DISPLAY.get(fam, fam)} | {_f(r['none']['mean_averted'])} / "
                 f"{_f(r['vae']['mean_averted'])} / {_f(r['ensemble']['mean_averted'])} | "
+                f"{averse} | "
                 f"{_f(e['ensemble_minus_vae']['beta_nonneg'], signed=True)}; "
                 f"{_f(e['ensemble_minus_vae']['all'], signed=True)} | "
                 f"{_f(r['none']['auroc_2s'], 3)} / {_f(r['vae']['auroc_2s'], 3)} / "
