@@ -61,7 +61,10 @@ Each variant changes only the `[vae]` table of one finished run (the base run): 
 likelihood (discretized logistic with a per-pixel or per-channel scale, Gaussian with a learned
 or a fixed per-channel scale, continuous Bernoulli), the KL weight (1, 2, 4), the latent size
 (32, 16), decoding by sample or by mean (`scripts/vae_variants.py`,
-`ppl_ood/experiment/variants.py`). The base run's predictors are copied, never retrained (they
+`ppl_ood/experiment/variants.py`); two more keep the base run's VAE and change how its row
+trained on reconstructions is trained: on one frozen sampled reconstruction per image
+(`recon-frozen`, the presets' way) or on a fresh one of each minibatch image at every step
+(`recon-fresh`). The base run's predictors are copied, never retrained (they
 read raw images); each variant's VAE is trained by the run's own training stage (one whose
 training settings equal another's, such as `decode = "mean"`, is reused), then the run's own
 prediction stage and report on the encoders `none` and `amortized`. The selection rule was fixed

@@ -209,22 +209,33 @@ def swap_run(
         return write_report(run, latent_map=False)  # the VAE's own run has its map
 
 
-def row_summary(metrics: dict, eval_set: str, row: Row) -> dict:
-    """Crashes averted (mean over levels; over the beta >= 0 levels), AUROC, TTC std of a row."""
-    s = metrics["sets"][eval_set]
-    table = next(r for r in s["table"]["rows"] if r["method"] == row.label)
+def curve_summary(metrics_set: dict, row: Row) -> dict:
+    """Crashes averted of a row on one set's table (mean over levels; over the beta >= 0 ones).
+
+    ``metrics_set`` is one set of a report (``metrics["sets"][name]``) or one of its tables by
+    cause (which have no scores).
+    """
+    table = next(r for r in metrics_set["table"]["rows"] if r["method"] == row.label)
     averted = np.asarray(table["averted"], dtype=float)
     averse = np.asarray(table["below_zero"]) == 0
-    scores = s["scores"][row.key]
     return {
         "method": row.label,
         "averted": [float(v) for v in averted],
         "beta_nonneg": [bool(v) for v in averse],
         "mean_averted": float(averted.mean()),
         "mean_averted_beta_nonneg": float(averted[averse].mean()) if averse.any() else None,
+        "beta0_point": table.get("neutral"),
+    }
+
+
+def row_summary(metrics: dict, eval_set: str, row: Row) -> dict:
+    """Crashes averted (mean over levels; over the beta >= 0 levels), AUROC, TTC std of a row."""
+    s = metrics["sets"][eval_set]
+    scores = s["scores"][row.key]
+    return {
+        **curve_summary(s, row),
         "auroc_2s": float(np.mean([sc["auroc_2s"] for sc in scores])),
         "ttc_std_mean": float(np.mean([sc["ttc_std_mean"] for sc in scores])),
-        "beta0_point": table.get("neutral"),
     }
 
 

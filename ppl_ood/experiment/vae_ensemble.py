@@ -42,28 +42,14 @@ DISAGREEMENT_MOTIONS = 200
 ROWS = {"none": "none", "vae": "amortized", "ensemble": ENCODER}
 
 
-def _curve_summary(metrics_set: dict, row: Row) -> dict:
-    """Crashes averted of a row (mean over levels; over the beta >= 0 levels), table only."""
-    table = next(r for r in metrics_set["table"]["rows"] if r["method"] == row.label)
-    averted = np.asarray(table["averted"], dtype=float)
-    averse = np.asarray(table["below_zero"]) == 0
-    return {
-        "method": row.label,
-        "averted": [float(v) for v in averted],
-        "beta_nonneg": [bool(v) for v in averse],
-        "mean_averted": float(averted.mean()),
-        "mean_averted_beta_nonneg": float(averted[averse].mean()) if averse.any() else None,
-    }
-
-
 def _rows(metrics_set: dict, fam: str, train_std: dict[str, float] | None) -> dict:
     """The three rows of a family on a set; ``train_std`` None: a table by cause (no scores)."""
-    from ppl_ood.experiment.swap import row_summary
+    from ppl_ood.experiment.swap import curve_summary, row_summary
     from ppl_ood.experiment.variants import vae_gain
 
     m = {"sets": {"s": metrics_set}}
     if train_std is None:
-        rows = {name: _curve_summary(metrics_set, Row(fam, enc)) for name, enc in ROWS.items()}
+        rows = {name: curve_summary(metrics_set, Row(fam, enc)) for name, enc in ROWS.items()}
     else:
         rows = {name: row_summary(m, "s", Row(fam, enc)) for name, enc in ROWS.items()}
     out: dict[str, Any] = {"rows": rows}
