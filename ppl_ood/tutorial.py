@@ -679,6 +679,31 @@ def student_version(nb):
 PAGES_CSS = "notebook.css"
 
 
+def offline_page(html: str, nb: Any) -> str:
+    r"""``html`` without the scripts nbconvert loads from the network where the page needs none.
+
+    nbconvert's page loads require.js (for widgets) and MathJax (for TeX) from a CDN. A page
+    with no widgets (``widgets`` in the notebook's metadata) and no TeX (``$`` or ``\(``
+    in a Markdown cell) renders the same without them, and then opens offline and loads
+    nothing from the network (nbconvert's mermaid loader imports its library only for a page
+    with a diagram); a page that needs either keeps both.
+
+    Args:
+        html: The exported page.
+        nb: Its notebook (an ``nbformat.NotebookNode`` or the same as a dict).
+    """
+    import re
+
+    tex = any(c.get("cell_type") == "markdown" and ("$" in c["source"] or "\\(" in c["source"])
+              for c in nb["cells"])  # fmt: skip
+    if tex or "widgets" in nb.get("metadata", {}):
+        return html
+    html = re.sub(r'<script src="https?://[^"]*">\s*</script>\n?', "", html)
+    return re.sub(r"(<!-- Load mathjax -->\s*)?(<!-- MathJax configuration -->\s*)?"
+                  r'<script type="text/x-mathjax-config">.*?</script>\s*'
+                  r"(<!-- End of mathjax configuration -->)?", "", html, flags=re.DOTALL)
+
+
 def share_stylesheet(html: str, folder: Path) -> str:
     """``html`` with the style blocks of its head moved into ``folder/PAGES_CSS``, linked.
 
@@ -767,7 +792,8 @@ def notebooks(
                 continue
             if execute:
                 html, _ = HTMLExporter().from_notebook_node(nb)
-                write_text_atomic(publish / f"{path.stem}.html", share_stylesheet(html, publish))
+                html = share_stylesheet(offline_page(html, nb), publish)
+                write_text_atomic(publish / f"{path.stem}.html", html)
                 written.append(publish / f"{path.stem}.html")
             if any(SOLUTION_TAG in c.get("metadata", {}).get("tags", []) for c in nb.cells):
                 student = publish / f"{path.stem}_student.ipynb"

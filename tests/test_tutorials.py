@@ -27,6 +27,7 @@ from ppl_ood.tutorial import (
     default_root,
     seeds_markdown,
     seeds_record,
+    offline_page,
     share_stylesheet,
     student_version,
 )
@@ -184,6 +185,18 @@ def test_published_pages_share_one_stylesheet_and_keep_a_different_one(tmp_path)
     assert share_stylesheet(page, tmp_path) == out  # the same styles: linked again
     other = page.replace("b{y}", "b{z}")
     assert share_stylesheet(other, tmp_path) == other  # other styles stay inline
+
+
+def test_published_pages_load_nothing_they_do_not_need():
+    page = ('<head><script src="https://cdnjs.example/require.min.js"></script>\n'
+            '<!-- Load mathjax -->\n<script src="https://cdnjs.example/mathjax.js"> </script>\n'
+            '<!-- MathJax configuration -->\n<script type="text/x-mathjax-config">\nx = 1;\n'
+            '</script>\n<!-- End of mathjax configuration --></head><body>p</body>')
+    plain = {"metadata": {}, "cells": [{"cell_type": "markdown", "source": "mean - 2 s"}]}
+    out = offline_page(page, plain)
+    assert "https://" not in out and "mathjax" not in out.lower() and out.endswith("<body>p</body>")
+    tex = {"metadata": {}, "cells": [{"cell_type": "markdown", "source": "$x$"}]}
+    assert offline_page(page, tex) == page  # a page with TeX keeps MathJax (and require.js)
 
 
 def _rows(n=200, seed=0):
