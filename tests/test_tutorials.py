@@ -25,9 +25,9 @@ from ppl_ood.tutorial import (
     chapter,
     chapter_files,
     default_root,
+    offline_page,
     seeds_markdown,
     seeds_record,
-    offline_page,
     share_stylesheet,
     student_version,
 )
