@@ -180,8 +180,10 @@ for s in ("test", "test_dark_ceiling"):
 
 # %%
 dark = band["test_dark_ceiling"]
+vae_rows = {Row(f, "amortized").label for f in cfg.families}
 recon_rows = {Row(f, "amortized", recon=True).label for f in cfg.recon_families}
-vae_rows = {Row(f, "amortized").label for f in cfg.families} | recon_rows
+# the claims on the families' rows: with and without the VAE (the recon-trained row: below)
+family_below = {s: {k: v for k, v in below[s].items() if k not in recon_rows} for s in SETS}
 tut.claim("under the dark ceiling every family averts more crashes with the VAE (50-90 %), and "
           "the bootstrap interval of every gain lies above 0",
           all(g["gain"] > 0 and g["low"] > 0 for g in gains["test_dark_ceiling"].values()),
@@ -191,14 +193,14 @@ tut.claim("on test (V-A's change) every family averts more crashes with the VAE 
 tut.claim("on test every row with the VAE reaches every level with beta >= 0, every row without "
           "it at least 4 of the 5 with beta < 0",
           all(len(v) == 0 if k in vae_rows else len(v) >= n_levels - 1
-              for k, v in below["test"].items()), below_zero=below["test"])
+              for k, v in family_below["test"].items()), below_zero=family_below["test"])
 tut.claim("under the dark ceiling NLL alone averts fewer crashes than every row with the VAE",
           all(dark["NLL"] < dark[k] for k in vae_rows), band=dark)
 tut.claim("under the dark ceiling every row without the VAE reaches every level with beta < 0, "
           "every row with it 50-70 % with beta >= 0",
           all(not {"50%", "60%", "70%"} & set(v) if k in vae_rows else len(v) == n_levels
-              for k, v in below["test_dark_ceiling"].items()),
-          below_zero=below["test_dark_ceiling"])
+              for k, v in family_below["test_dark_ceiling"].items()),
+          below_zero=family_below["test_dark_ceiling"])
 tut.claim("in the training environments every row reaches 50-80 % with beta >= 0",
           all(not {"50%", "60%", "70%", "80%"} & set(v) for v in below[TRAIN_SET].values()),
           below_zero=below[TRAIN_SET])
@@ -229,3 +231,24 @@ for s in SETS:
         f"{f} {g['gain']:+.1f} [{g['low']:+.1f}, {g['high']:+.1f}]" for f, g in recon[s].items()))
 tut.say("levels the recon-trained row reaches with beta < 0: " + "; ".join(
     f"{s} {', '.join(below[s][k]) or 'none'}" for s in SETS for k in sorted(recon_rows)))
+
+# %% [markdown]
+# What the three training seeds of the record show (the numbers above are this seed's): on
+# `test` the recon-trained row averts about as many crashes as Deterministic + VAE (within 3
+# points on the mean over 50-90 %, every seed's interval containing 0); under the dark
+# ceiling it never averts more, and on two of the three seeds far fewer (11.7 and 23.0 points),
+# with most of its levels reached with beta < 0. Matching the training images to the decoded
+# inputs does not repair what the VAE loses: the loss is in what the analogues show, not in
+# the predictor's unfamiliarity with decoded images. (Trained to convergence, the same row
+# against fresh reconstructions at every step: docs/generative.md, section 2.)
+
+# %%
+det = "deterministic"
+tut.claim("on test the recon-trained row is within 3 points of Deterministic + VAE (mean over "
+          "50-90 %) and its bootstrap interval contains 0",
+          abs(recon["test"][det]["gain"]) < 3
+          and recon["test"][det]["low"] <= 0 <= recon["test"][det]["high"],
+          gain=recon["test"][det])
+tut.claim("under the dark ceiling the recon-trained row averts no more crashes than "
+          "Deterministic + VAE (gain below 1 point, mean over 50-90 %)",
+          recon["test_dark_ceiling"][det]["gain"] < 1, gain=recon["test_dark_ceiling"][det])
