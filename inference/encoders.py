@@ -24,6 +24,7 @@ arguments (from ``--encoder-option KEY=VALUE`` or an experiment's ``[encoders.NA
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -197,14 +198,31 @@ class EnsembleEncoder(EncoderPosterior):
         return {"members": list(self._members)}
 
     def draw(self, vae, images, num_samples, seed):
-        """The ensemble's guide draws z inside the predictive (members loaded once)."""
-        from ppl_ood.models.io import load_vae
+        """The ensemble's guide draws z inside the predictive (members loaded once per process)."""
         from ppl_ood.models.vae import VAEEnsemble
 
         if self._loaded is None:
-            self._loaded = [load_vae(p) for p in self._members]
+            self._loaded = [_member_vae(p) for p in self._members]
         members = [vae, *(m.to(images.device) for m in self._loaded)]
         return EncoderDraws(use_guide=True, vae=VAEEnsemble(members))
+
+
+def _member_vae(path: str) -> Any:
+    """A member VAE from its checkpoint folder, loaded once per process while the file stays.
+
+    A prediction stage builds the encoder anew for every batch; the members are read once.
+    """
+    from pathlib import Path
+
+    st = (Path(path) / "model.safetensors").stat()
+    return _load_member(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=16)
+def _load_member(path: str, size: int, mtime_ns: int) -> Any:
+    from ppl_ood.models.io import load_vae
+
+    return load_vae(path)
 
 
 def _sampler_options(name: str, fn: Any, options: dict, extra: tuple[str, ...] = ()) -> dict:

@@ -417,6 +417,11 @@ class VAEEnsemble(nn.Module):
             member: (S,) the member of each particle.
         """
         idx = member.to(z.device).long().reshape(-1)
+        if idx.numel() and not (0 <= int(idx.min()) and int(idx.max()) < self.num_members):
+            raise ValueError(
+                f"member: indices {int(idx.min())}..{int(idx.max())} outside the ensemble's "
+                f"0..{self.num_members - 1}; give each particle one of its K members"
+            )
         if idx.shape[0] != z.shape[0]:
             raise ValueError(
                 f"member: {idx.shape[0]} members for {z.shape[0]} particles of z; give one per "

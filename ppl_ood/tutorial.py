@@ -441,12 +441,19 @@ def _plain(v: Any) -> Any:
 
 
 def _prepared(run, seed: int = 0) -> bool:
-    """Whether every stage of the tutorial's run is finished for ``seed`` (``config.json``)."""
-    path = run.root / "config.json"
+    """Whether every stage of the tutorial's run is finished for ``seed`` (``config.json``).
+
+    A cache made with other settings (an older tutorial preset) is not prepared: preparing it
+    then says to remove it (:func:`prepare`).
+    """
+    from ppl_ood.experiment.config import RUN_IGNORED
+
     try:
-        return seed in json.loads(path.read_text()).get("seeds", [])
-    except (OSError, json.JSONDecodeError):
+        conf = run.read_config()
+    except (OSError, ValueError):
         return False
+    mine = {k: v for k, v in run.cfg.to_dict().items() if k not in RUN_IGNORED}
+    return seed in conf.get("seeds", []) and conf.get("experiment") == mine
 
 
 def prepare(scale: str = "full", root: str | Path | None = None, seed: int = 0) -> Path:
@@ -460,7 +467,13 @@ def prepare(scale: str = "full", root: str | Path | None = None, seed: int = 0) 
     tut = Tutorial("prepare", scale, Path(root) if root is not None else default_root(scale))
     run = tut._run_folder()
     with output_lock(run.root, "--dir", "the tutorial"):
-        run.write_config()
+        try:
+            run.write_config()
+        except ValueError as err:  # a cache of an older tutorial preset
+            raise RuntimeError(
+                f"the tutorial's cache {tut.root} was made with other settings ({err}); remove "
+                f"it (rm -r {tut.root}) and rerun: the tutorial remakes it"
+            ) from None
         run.data()
         run.train(seed)
         run.predict(seed)
@@ -694,7 +707,11 @@ def offline_page(html: str, nb: Any) -> str:
     """
     import re
 
-    tex = any(c.get("cell_type") == "markdown" and ("$" in c["source"] or "\\(" in c["source"])
+    def text(cell) -> str:  # a cell's source: a string, or a list of lines
+        src = cell.get("source", "")
+        return src if isinstance(src, str) else "".join(src)
+
+    tex = any(c.get("cell_type") == "markdown" and ("$" in text(c) or "\\(" in text(c))
               for c in nb["cells"])  # fmt: skip
     if tex or "widgets" in nb.get("metadata", {}):
         return html

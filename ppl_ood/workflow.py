@@ -131,6 +131,8 @@ def fresh_reconstructions(vae):
 
     def transform(batch):
         images, *rest = batch
+        if next(vae.parameters()).device != images.device:  # the data's device (cfg.device)
+            vae.to(images.device)
         with torch.no_grad():
             mu, sd = vae.encode(images)  # (b, D) each
             x = vae.sample_x(mu + sd * torch.randn_like(mu)).clamp(0, 1)  # (b, 3, 36, 64)

@@ -6,7 +6,9 @@ says what is measured) and writes its record (sealed JSON) and the members' reco
 ``scripts/generative_page.py --ensemble RECORD`` puts them on docs/generative.md. Prints the
 tables.
 
-Usage (a converged run extended with the ensemble rows: only the new predictions run)::
+Usage (a converged run extended with the ensemble rows: only the new predictions run; a run
+folder is extended only with the settings it was made with, so a run made before the textures
+preset's ``kl_weight = 2`` is extended from a TOML file of its own settings)::
 
     ppl-ood reproduce textures --preset converged --seeds 3 \
         --encoders none,amortized,mcmc,ensemble --out runs/textures-converged

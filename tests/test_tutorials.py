@@ -197,6 +197,8 @@ def test_published_pages_load_nothing_they_do_not_need():
     assert "https://" not in out and "mathjax" not in out.lower() and out.endswith("<body>p</body>")
     tex = {"metadata": {}, "cells": [{"cell_type": "markdown", "source": "$x$"}]}
     assert offline_page(page, tex) == page  # a page with TeX keeps MathJax (and require.js)
+    lines = {"metadata": {}, "cells": [{"cell_type": "markdown", "source": ["a ", "$x$"]}]}
+    assert offline_page(page, lines) == page  # a source given as a list of lines
 
 
 def _rows(n=200, seed=0):
@@ -223,3 +225,16 @@ def test_band_gain_intervals_pair_the_motions():
     moved = dict(rows["bad"], index=rows["bad"]["index"][::-1].copy())
     with pytest.raises(ValueError, match="covers other motions"):
         band_gain_intervals({"good": rows["good"], "bad": moved}, rules, {"g": ("good", "bad")})
+
+
+def test_a_cache_of_other_settings_says_to_remove_it(tmp_path):
+    """A runs/tutorial of an older tutorial preset is not used as it stands: it is named."""
+    from ppl_ood.experiment import Run, load_experiment
+    from ppl_ood.tutorial import EXPERIMENT, PRESET, TINY, prepare
+
+    older = load_experiment(EXPERIMENT, PRESET, {**TINY, "recon_families": []})
+    run = Run(older, tmp_path / EXPERIMENT)
+    run.write_config()
+    run.mark_done(0)  # finished, but of other settings
+    with pytest.raises(RuntimeError, match="made with other settings .*remove it"):
+        prepare("tiny", tmp_path)

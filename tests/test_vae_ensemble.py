@@ -93,6 +93,21 @@ def test_members_must_share_latents_and_likelihood():
         VAEEnsemble([])
 
 
+def test_members_out_of_range_are_refused():
+    ens = VAEEnsemble(_vaes(2))
+    with pytest.raises(ValueError, match="member: indices 0..2 outside the ensemble's 0..1"):
+        ens.likelihood(torch.zeros(3, 3), torch.tensor([0, 1, 2]))
+
+
+def test_one_seed_is_refused_before_any_stage(tmp_path):
+    over = {**TINY_RUN, "encoders": ["none", "ensemble"], "drive_envs": [],
+            "families": ["deterministic"], "recon_families": []}  # fmt: skip
+    cfg = load_experiment(TINY_EXPERIMENT, "quick", over)
+    with pytest.raises(ValueError, match="seeds \\(--seeds\\): .*pass --seeds 2 or more"):
+        reproduce(cfg, tmp_path / "run", seeds=1, workers=1, progress=False)
+    assert not (tmp_path / "run" / "data").exists()  # nothing was generated
+
+
 @pytest.mark.parametrize("bad", ["runs/a/vae", 3])
 def test_members_option_is_a_list_of_folders(bad):
     with pytest.raises(ValueError, match="members must be a list of VAE checkpoint folders"):

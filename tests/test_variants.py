@@ -145,6 +145,13 @@ def test_the_choice_reads_no_test_set_number(study):
         r["selection"]["auroc_decoded"] = 0.9
     ranked["variants"]["decode-mean"]["selection"]["val_bits_per_dim"] = -1.0
     assert choose_variant(ranked)["variant"] == "decode-mean"
+    # a variant that changes only how the predictors train has the base run's VAE: never chosen
+    recon = copy.deepcopy(ranked["variants"]["decode-mean"])
+    recon["options"] = {"recon_mode": "fresh"}
+    recon["selection"]["val_bits_per_dim"] = -2.0
+    ranked["variants"]["recon-fresh"] = recon
+    ranked["order"] = [*ranked["order"], "recon-fresh"]
+    assert choose_variant(ranked)["variant"] == "decode-mean"
 
 
 def test_the_page_has_the_variants_section(study, tmp_path):

@@ -78,6 +78,12 @@ def reproduce(
                     )
                 run.write_config()  # refuses a folder of other settings
                 return write_report(run)
+            if run.joins_seeds() and seeds < 2:  # before any stage: it would fail at predict
+                raise ValueError(
+                    "seeds (--seeds): an encoder of this experiment joins the VAEs of the "
+                    f"run's other seeds (ensemble), and --seeds is {seeds}; pass --seeds 2 or "
+                    "more, or name its members in its [encoders.NAME] table"
+                )
             run.write_config()
             run.data()
             if run.joins_seeds():  # an ensemble of the seeds' VAEs: every VAE before predicting

@@ -275,8 +275,8 @@ class Run(RunLayout):
             if not others:
                 raise ValueError(
                     f"encoders: {encoder!r} joins the VAEs of the run's other seeds, and this "
-                    f"run has one seed; pass --seeds 2 or more, or name the VAEs in its table "
-                    f"([encoders.{encoder}] {key} = [\"DIR\", ...])"
+                    f"run has no other seed; pass --seeds 2 or more, or name the VAEs in its "
+                    f"table ([encoders.{encoder}] {key} = [\"DIR\", ...])"
                 )
             options[key] = [str(self.checkpoint(s, "vae")) for s in others]
         return options
@@ -303,14 +303,15 @@ class Run(RunLayout):
         c = self.cfg
         where = c.encoder_setting(row.encoder)
         n = where["motions"]
-        if not ENCODERS.get(row.encoder, "encoders").needs_vae:  # nothing is decoded
+        needs_vae = ENCODERS.get(row.encoder, "encoders").needs_vae
+        if not needs_vae:  # nothing is decoded
             base = {k: v for k, v in base.items() if k != "decode"}
         return {
             **base,
             "indices": idx[:n] if n else idx,
             "encoder": row.encoder,
             "encoder_options": self.encoder_options(seed, row.encoder),
-            "vae": None if row.encoder == "none" else str(self.checkpoint(seed, "vae")),
+            "vae": str(self.checkpoint(seed, "vae")) if needs_vae else None,
             "predictor": str(self.checkpoint(seed, row.model)),
             "batch": where["batch"],
             "out": str(self.prediction(seed, eval_set, row)),

@@ -201,6 +201,17 @@ def _reusable_vae(cfg, seed: int, candidates: list[Path]) -> Path | None:
     return None
 
 
+def _same_recon_mode(checkpoint: Path, cfg) -> bool:
+    """Whether a recon-trained checkpoint was trained with ``cfg``'s ``recon_mode``."""
+    from ppl_ood.checkpoint import CheckpointError, read_metadata
+
+    try:
+        prov = read_metadata(checkpoint).get("provenance") or {}
+    except (CheckpointError, OSError, ValueError):
+        return False
+    return prov.get("recon_mode", "frozen") == cfg.recon_mode
+
+
 def variant_run(
     base_run: Path, options: dict, out: Path, seed: int = 0, workers: int = 2,
     progress: bool = True, reuse: list[Path] | tuple[Path, ...] = (),
@@ -246,6 +257,8 @@ def variant_run(
         recon = [Row(f, "amortized", recon=True).model for f in cfg.recon_families]
         for fam in [*cfg.families, *recon]:  # raw images: the VAE plays no part; the recon rows
             s, d = base.checkpoint(seed, fam), run.checkpoint(seed, fam)  # are retrained if other
+            if fam in recon and (d / "meta.json").is_file() and not _same_recon_mode(s, cfg):
+                continue  # the variant's own (a fresh one): the base run's is not its own
             if not same_checkpoint(s, d):
                 d.parent.mkdir(parents=True, exist_ok=True)
                 copy_checkpoint(s, d)
@@ -540,7 +553,8 @@ def choose_variant(study: dict) -> dict:
     (``selection.auroc_decoded``: validation motions of the training environments); variants
     within 0.01 of the best are tied and the lower validation NLL in bits/dim wins (equal NLLs:
     the earlier variant). A variant whose training diverged, or whose AUROC or NLL is not a
-    number, is never chosen
+    number, is never chosen, nor one that changes only how the predictors are trained
+    (:data:`PREDICTOR_OPTIONS`: it has the base run's VAE)
     (:func:`~ppl_ood.experiment.compare_vae.best_by_fidelity`, the rule of
     :func:`~ppl_ood.experiment.compare_vae.choose_setting` with the decoding fixed by the
     variant). No test-set number is read.
@@ -552,6 +566,8 @@ def choose_variant(study: dict) -> dict:
 
     scores = {}
     for name in order(study):
+        if set(study["variants"][name].get("options", {})) & set(PREDICTOR_OPTIONS):
+            continue  # the base run's VAE, other predictors: not a choice of generative model
         sel = study["variants"][name].get("selection")
         if sel is not None:  # a diverged variant has none
             scores[name] = (num(sel["auroc_decoded"]), num(sel["val_bits_per_dim"]))
