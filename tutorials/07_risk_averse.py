@@ -165,7 +165,7 @@ for s in ("test", "test_dark_ceiling"):
 #   while the rows without the VAE are reached with beta < 0 (their mean alone already stops
 #   the car on most motions). Whether each bootstrap interval lies above 0 depends on the
 #   seed. Trained to convergence the gain on `test` stays, over three seeds, though its cells
-#   without the VAE are at beta < 0 (docs/results_textures.md).
+#   without the VAE are at beta < 0 (docs/results_textures_kl1.md, the VAE of this tutorial).
 # * **`test_dark_ceiling` (only the ceiling: the paper's Sec. I example of a change that
 #   should not matter; not one of its experiments).** The analogues have a familiar ceiling
 #   (chapter 4), and with the VAE every family stops on more of the crashes, with a bootstrap

@@ -98,7 +98,7 @@ tut.say("test_all, crashes averted on the mean over 50-90 % autonomy: "
 #   builds such a scenario at the tutorial's scale.
 # * **Not robustly on `test_all`.** Trained to convergence, the VAE's gain on `test_all` has
 #   come out with either sign: every family gained in the latest three-seed run, two of the
-#   four lost in one made on another kind of CPU (docs/results_textures.md), and
+#   four lost in one made on another kind of CPU (docs/results_textures_kl1.md), and
 #   docs/generative_earlier.md measures that the VAE's training length alone can flip it.
 #   And there every row, with the VAE or without, is reached with beta < 0: not where the paper's
 #   risk-averse claim can be judged.
