@@ -144,6 +144,8 @@ def _variants_section(folder: Path, out: Path) -> list[str]:
         parts.append(f"![{study['experiment']} variants' reconstructions]({rel})\n")
     for name in var.order(study):
         r = study["variants"][name]
+        if set(r.get("options", {})) & set(var.PREDICTOR_OPTIONS):
+            continue  # the base run's VAE: its reconstructions are the default's
         src = folder / r["figure"] if "figure" in r else None
         if src is not None and src.is_file():
             target = dest / f"reconstructions_{r['folder']}.png"
