@@ -698,8 +698,9 @@ def offline_page(html: str, nb: Any) -> str:
     nbconvert's page loads require.js (for widgets) and MathJax (for TeX) from a CDN. A page
     with no widgets (``widgets`` in the notebook's metadata) and no TeX (``$`` or ``\(``
     in a Markdown cell) renders the same without them, and then opens offline and loads
-    nothing from the network (nbconvert's mermaid loader imports its library only for a page
-    with a diagram); a page that needs either keeps both.
+    nothing from the network; a page that needs either keeps both. A page without a mermaid
+    diagram also drops nbconvert's mermaid loader (about 420 lines of script that would look for
+    one), which every page would otherwise repeat.
 
     Args:
         html: The exported page.
@@ -713,6 +714,9 @@ def offline_page(html: str, nb: Any) -> str:
 
     tex = any(c.get("cell_type") == "markdown" and ("$" in text(c) or "\\(" in text(c))
               for c in nb["cells"])  # fmt: skip
+    if not any("mermaid" in text(c) for c in nb["cells"]):  # no diagram: no diagram loader
+        html = re.sub(r'<script type="module">(?:(?!</script>).)*?\.jp-Mermaid.*?</script>\s*'
+                      r"(<!-- End of mermaid configuration -->)?", "", html, flags=re.DOTALL)
     if tex or "widgets" in nb.get("metadata", {}):
         return html
     html = re.sub(r'<script src="https?://[^"]*">\s*</script>\n?', "", html)

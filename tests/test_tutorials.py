@@ -199,6 +199,11 @@ def test_published_pages_load_nothing_they_do_not_need():
     assert offline_page(page, tex) == page  # a page with TeX keeps MathJax (and require.js)
     lines = {"metadata": {}, "cells": [{"cell_type": "markdown", "source": ["a ", "$x$"]}]}
     assert offline_page(page, lines) == page  # a source given as a list of lines
+    loader = ('<head><script type="module">\nconst d = document.querySelectorAll(".jp-Mermaid");'
+              '\n</script>\n<!-- End of mermaid configuration --></head><body>p</body>')
+    assert offline_page(loader, plain) == "<head></head><body>p</body>"  # no diagram, no loader
+    chart = {"metadata": {}, "cells": [{"cell_type": "markdown", "source": "```mermaid"}]}
+    assert offline_page(loader, chart) == loader  # a page with a diagram keeps its loader
 
 
 def _rows(n=200, seed=0):
