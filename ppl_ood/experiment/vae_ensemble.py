@@ -83,13 +83,12 @@ def set_summaries(metrics: dict, families: list[str]) -> dict:
             f"'{ENCODER}' (`ppl-ood reproduce ... --seeds N --encoders none,amortized,{ENCODER}` "
             "on the same --out, N >= 2)"
         )
+    ref = {fam: {k: row_summary({"sets": {"t": train}}, "t", Row(fam, enc))["ttc_std_mean"]
+                 for k, enc in ROWS.items() if k != "none"}
+           for fam in families}  # fmt: skip
     out: dict[str, dict] = {}
     for name, s in sets.items():
-        out[name] = {"families": {}}
-        for fam in families:
-            ref = {k: row_summary({"sets": {"t": train}}, "t", Row(fam, enc))["ttc_std_mean"]
-                   for k, enc in ROWS.items() if k != "none"}  # fmt: skip
-            out[name]["families"][fam] = _rows(s, fam, ref)
+        out[name] = {"families": {fam: _rows(s, fam, ref[fam]) for fam in families}}
         unf = (s.get("by_cause") or {}).get("unfamiliar")
         if unf is not None:
             out[name]["unfamiliar"] = {
